@@ -331,7 +331,7 @@ def _hub_servers(
 
 
 def _slcan_helper(paths: Any, stop: MpEvent) -> None:
-    from bridge.slcan_adapter import SlcanAdapter
+    from bridge.transports.slcan_adapter import SlcanAdapter
 
     buses = [can.Bus(interface="virtual", channel="slcan-bench") for _ in range(2)]
     adapters = [SlcanAdapter(b) for b in buses]

@@ -37,10 +37,11 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bridge.experiments import experiment_rig  # noqa: E402
-from bridge.realtime import EpochGate, RealtimeOptions, format_realtime  # noqa: E402
-from bridge.run import node_command  # noqa: E402
-from bridge.transport import hub_map  # noqa: E402
+from bridge.experiments.registry import experiment_rig  # noqa: E402
+from bridge.rig.orchestrate import node_command  # noqa: E402
+from bridge.runtime.epoch import EpochGate  # noqa: E402
+from bridge.runtime.realtime import RealtimeOptions, format_realtime  # noqa: E402
+from bridge.transports.busmap import hub_map  # noqa: E402
 
 
 def main() -> int:

@@ -27,10 +27,15 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bridge.experiments import EXPERIMENTS, experiment_rig, summarize_any  # noqa: E402
-from bridge.recording import RunRecorder, load_recording  # noqa: E402
-from bridge.run import run_rig  # noqa: E402
-from bridge.transport import Transport  # noqa: E402
+from bridge.experiments.registry import (  # noqa: E402
+    EXPERIMENTS,
+    experiment_rig,
+    load_recording,
+)
+from bridge.experiments.run import summarize_any  # noqa: E402
+from bridge.recording.recorder import RunRecorder  # noqa: E402
+from bridge.rig.orchestrate import run_rig  # noqa: E402
+from bridge.transports.busmap import Transport  # noqa: E402
 
 
 def cpu_s() -> float:

@@ -23,14 +23,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import can.interfaces.virtual as virtual_bus
 
-import bridge.node as node
+import bridge.runtime.node as node
 import firmware_sim.cutting as cutting
 import firmware_sim.daq as daq
 import firmware_sim.machine as machine
 import firmware_sim.pmac as pmac
-from bridge.experiments import experiment_rig
-from bridge.run import run_rig
-from bridge.transport import Transport
+from bridge.experiments.registry import experiment_rig
+from bridge.rig.orchestrate import run_rig
+from bridge.transports.busmap import Transport
 
 HOT: tuple[tuple[Any, str, str], ...] = (
     (machine.Machine, "advance", "machine"),

@@ -4,7 +4,7 @@
     python benchmarks/rig_speed.py --duration 4 --only direct virtual
 
 Baseline: the same three devices and the same virtual-time rules on a bus-free in-process
-link (bridge.direct.DirectBus). Every run must give the same profile hash (checked).
+link (bridge.transports.direct.DirectBus). Every run must give the same profile hash (checked).
 Multi-process wall times include starting the three node processes (imports) and the
 boot barrier; `steady` subtracts the time to the first simulated second to show the
 running rate.
@@ -19,10 +19,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge.analysis import summarize
-from bridge.experiments import EXPERIMENTS, experiment_rig
-from bridge.run import run_rig
-from bridge.transport import Transport, vcan_reason
+from bridge.analysis.groove import summarize
+from bridge.experiments.registry import EXPERIMENTS, experiment_rig
+from bridge.rig.orchestrate import run_rig
+from bridge.transports.busmap import Transport, vcan_reason
 
 
 def measure(transport: Transport, duration: float | None) -> dict[str, float | str]:

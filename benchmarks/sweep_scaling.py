@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bridge.sweep import SweepResult, make_spec, parse_grid, run_sweep  # noqa: E402
+from bridge.sweep.runner import SweepResult, make_spec, parse_grid, run_sweep  # noqa: E402
 
 
 def sweep_once(values: list[str], duration_s: float, out: Path, *, workers: int | None = None,

@@ -1,6 +1,6 @@
 """The device interface every emulated device implements, and its parameters.
 
-A device is bound to the bus by the node runtime (``bridge.node``); it never sees a
+A device is bound to the bus by the node runtime (``bridge.runtime.node``); it never sees a
 frame. It reads its input pins through :class:`Inputs` and drives its output pins
 through :class:`Outputs`:
 

@@ -2,7 +2,7 @@
 
 Pure and deterministic: no I/O, no threads, no clock. The caller says how far the
 device has advanced (``now_ns``) and passes an :class:`~firmware_sim.base.Outputs`
-for the notes; :mod:`bridge.host_link` calls it inside the node loop between two
+for the notes; :mod:`bridge.runtime.host_link` calls it inside the node loop between two
 ``advance`` calls, tests call it directly between advances of a bare :class:`Pmac`.
 A change takes effect at the PMAC's next loop tick, ``t_eff = ceil(now / T)·T``, and
 every change is noted at that time (``host link: I330=50000 …``).

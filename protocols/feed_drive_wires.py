@@ -93,10 +93,10 @@ def feed_drive_harness(
     torque_full_scale_nm : N·m at +10 V on ``torque_cmd``
     cmd_bitrate : bitrate of the classic command bus ``drive_cmd`` in bit/s
     fb_bitrate, fb_data_bitrate : nominal and data-phase bitrates of the CAN FD feedback bus ``drive_fb``
-    ceiling : refuse a load above this fraction of a bus (checked by ``bridge.busload``)
+    ceiling : refuse a load above this fraction of a bus (checked by ``protocols.busload``)
     link_latency_s : transmission + driver latency of every link in s (all frames hold one sample)
 
-    Worst-case loads at the defaults (``bridge.busload``): ``drive_cmd`` 4000 torque frames/s
+    Worst-case loads at the defaults (``protocols.busload``): ``drive_cmd`` 4000 torque frames/s
     (8 bytes, classic, 135 bits) + the controller heartbeat = 55.4 %; ``drive_fb`` 4000 encoder
     frames/s (16 bytes FD, 34 + 193 bits) + 1000 status frames/s (5 bytes, classic) + the drive
     heartbeat = 40.9 %.

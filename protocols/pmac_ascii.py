@@ -2,7 +2,7 @@
 
 Pure: bytes and text in, a command data model and reply bytes out. No I/O, no
 controller state — :mod:`firmware_sim.pmac_terminal` executes the commands and
-:mod:`bridge.host_link` carries the bytes (pseudo-terminal, TCP). The subset, its
+:mod:`bridge.runtime.host_link` carries the bytes (pseudo-terminal, TCP). The subset, its
 units and the error numbers are documented in docs/pmac-host-link.md.
 
 Layers

@@ -18,7 +18,7 @@ commands::
 digit 0..F, mapping to 0..8, 12, 16, 20, 24, 32, 48, 64 bytes. With timestamps on
 (``Z1``) the adapter appends four hex digits: milliseconds modulo 60000.
 
-Nothing here does I/O; ``bridge.slcan_adapter`` binds these functions to a pty.
+Nothing here does I/O; ``bridge.transports.slcan_adapter`` binds these functions to a pty.
 """
 
 from __future__ import annotations

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 
-from bridge.mcap_io import McapFormatError, McapTruncatedWarning, scan_mcap
+from bridge.recording.mcap_io import McapFormatError, McapTruncatedWarning, scan_mcap
 
 
 def wait_for_frames(path: Path, proc: subprocess.Popen[bytes], timeout_s: float = 120.0) -> None:

@@ -15,7 +15,7 @@ if str(REPO) not in sys.path:
 
 def vcan_available(channel: str = "vcan0") -> str | None:
     """None if ``channel`` can be opened as a raw CAN socket, else the reason it cannot."""
-    from bridge.transport import vcan_reason
+    from bridge.transports.busmap import vcan_reason
 
     return vcan_reason(channel)
 

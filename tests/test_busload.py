@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from bridge.busload import bus_loads, check_harness, format_budget, frame_bits, frame_time_s
+from protocols.busload import bus_loads, check_harness, format_budget, frame_bits, frame_time_s
 from protocols.errors import HarnessError
 from protocols.wires import BusSpec, Harness, StreamWire, WireKind, thesis_harness
 

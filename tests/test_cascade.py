@@ -2,7 +2,7 @@
 
 Independent references: eq. 12–13 by hand; the critically damped I-P velocity loop's closed
 form (rise time 3.36/a, a = π·K_PV); the P position loop's ramp lag v·(1/K_PP + K_DP·T/128);
-the failsafe timing from the status rate and the link latency; and bridge.node's runtime,
+the failsafe timing from the status rate and the link latency; and bridge.runtime.node's runtime,
 which must give bit-identical logs.
 """
 
@@ -15,17 +15,15 @@ from typing import Any
 import numpy as np
 import pytest
 
+from bridge.analysis.feed_drive import feed_drive_summary, profile_hash_input, velocity_step_summary
 from firmware_sim.base import ParamError, ParamValue
 from firmware_sim.cascade import (
     CascadeController,
     CascadeGains,
     Tuning,
-    feed_drive_summary,
-    profile_hash_input,
     rig_params,
     run_bus_free,
     t_iv_s,
-    velocity_step_summary,
 )
 from firmware_sim.feed_drive import FeedDrive
 from firmware_sim.testing import ArrayInputs, CollectOutputs
@@ -136,9 +134,10 @@ def test_failsafe_halts_every_axis_one_status_sample_plus_latency_later() -> Non
 
 
 def test_node_runtime_gives_the_same_numbers_as_the_bus_free_runner() -> None:
-    from bridge.rig import RigSpec, make_rig
-    from bridge.run import run_rig
-    from bridge.transport import Transport
+    from bridge.rig.config import make_rig
+    from bridge.rig.orchestrate import run_rig
+    from bridge.rig.specs import RigSpec
+    from bridge.transports.busmap import Transport
 
     vals: dict[str, ParamValue] = {"pmac.tuning": "forming", "feed_drive.paper_load_final_nm": LOAD_TRIP}
     spec = RigSpec("feed-drive-test", {"pmac": "firmware_sim.cascade:CascadeController",
@@ -215,7 +214,8 @@ def test_harness_must_match_the_servo_rate() -> None:
 
 
 def test_hemisphere_contour_numbers() -> None:
-    from firmware_sim.cascade import EXPERIMENT_VALUES, hemisphere_summary
+    from bridge.analysis.feed_drive import hemisphere_summary
+    from firmware_sim.cascade import EXPERIMENT_VALUES
 
     small = {**EXPERIMENT_VALUES["forming-hemisphere"], "pmac.hemisphere_radius_mm": 0.6,
              "pmac.hemisphere_z_step_mm": 0.1, "pmac.hemisphere_contours": 1, "pmac.feed_mm_per_min": 600.0,

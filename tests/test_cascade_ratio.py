@@ -18,11 +18,11 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from bridge.analysis.feed_drive import feed_drive_summary
 from firmware_sim.base import ParamValue
 from firmware_sim.cascade import (
     CascadeController,
     feed_drive_harness_from_params,
-    feed_drive_summary,
     rig_params,
     run_bus_free,
 )

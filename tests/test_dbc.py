@@ -189,7 +189,7 @@ def test_extended_fd_frame(tmp_path: Path) -> None:
 
 
 def test_cli_writes_the_dbc(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from bridge.cli import main
+    from bridge.cli.main import main
 
     out = tmp_path / "x.dbc"
     assert main(["dbc", "-o", str(out)]) == 0

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from _traffic import thesis_frames
 
-from bridge.cli import main
-from bridge.cmd_inspect import decode_columns, decode_rows
+from bridge.cli.main import main
+from bridge.recording.logfiles import decode_columns, decode_rows
 from protocols.frames import StreamCodec
 from protocols.wires import thesis_harness
 
@@ -105,7 +105,7 @@ def test_cli_reports_skipped_frames_and_bad_files(tmp_path: Path, capsys: pytest
 
 
 def test_cli_decodes_a_truncated_recording_and_says_so(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from bridge.mcap_io import McapRecorder
+    from bridge.recording.mcap_io import McapRecorder
 
     path = tmp_path / "cut.mcap"
     with McapRecorder(path, chunk_bytes=2048) as rec:

@@ -8,10 +8,11 @@ from __future__ import annotations
 
 import pytest
 
-from bridge.analysis import logs_hash, summarize
-from bridge.experiments import EXPERIMENTS, experiment_rig
-from bridge.run import run_rig
-from bridge.transport import Transport
+from bridge.analysis.groove import summarize
+from bridge.analysis.hashing import logs_hash
+from bridge.experiments.registry import EXPERIMENTS, experiment_rig
+from bridge.rig.orchestrate import run_rig
+from bridge.transports.busmap import Transport
 
 DURATION_S = 0.25  # long enough to be in the groove (it starts after 0.1 s) and cutting
 

@@ -1,4 +1,4 @@
-"""``hilbridge doctor`` and the [hardware] table of a rig config (bridge/doctor.py, bridge/hardware.py).
+"""``hilbridge doctor`` and the [hardware] table of a rig config (bridge/diagnostics/doctor.py, bridge/rig/hardware.py).
 
 Interfaces that cannot exist here (a serial port that is not there, an unknown backend)
 must fail with an explanation; ones that can (python-can ``virtual``) must open, and their
@@ -12,9 +12,9 @@ from pathlib import Path
 
 import pytest
 
-from bridge.cli import main
-from bridge.doctor import Check, Status, configured_bitrates, run_doctor
-from bridge.hardware import BusConfig, Role, split_config
+from bridge.cli.main import main
+from bridge.diagnostics.doctor import Check, Status, configured_bitrates, run_doctor
+from bridge.rig.hardware import BusConfig, Role, split_config
 from firmware_sim.base import ParamError
 
 

@@ -1,4 +1,4 @@
-"""Frames lost, duplicated and reordered on a link (bridge/faults.py), in virtual and real time.
+"""Frames lost, duplicated and reordered on a link (bridge/transports/faults.py), in virtual and real time.
 
 Virtual time must absorb duplicates and reorders (the result is bit-identical to a clean
 run) and turn a lost frame into an error that names the wire and the missing sample;
@@ -16,9 +16,10 @@ import can
 import numpy as np
 import pytest
 
-from bridge.faults import CAN_ERR_PROT, FaultSpec, FaultSpecError, FaultyBus
-from bridge.node import NodeError, NodeRuntime, run_cooperative
-from bridge.realtime import RealtimeRuntime
+from bridge.runtime.node import NodeError, NodeRuntime
+from bridge.runtime.realtime import RealtimeRuntime
+from bridge.runtime.schedulers import run_cooperative
+from bridge.transports.faults import CAN_ERR_PROT, FaultSpec, FaultSpecError, FaultyBus
 from firmware_sim.base import Params
 from tests._rt_devices import RAMP_ID, SPF, Sink, Source, pair_harness
 

@@ -184,7 +184,7 @@ def test_bad_configuration_is_refused_with_the_fix() -> None:
 
 
 def test_harness_fits_its_buses_and_keeps_clear_of_the_thesis_ids() -> None:
-    from bridge.busload import check_harness
+    from protocols.busload import check_harness
     from protocols.wires import thesis_harness
 
     loads = {bl.bus.name: bl.load for bl in check_harness(H)}  # raises above the 80 % ceiling

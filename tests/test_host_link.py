@@ -24,9 +24,10 @@ import numpy as np
 import pytest
 import serial
 
-from bridge.experiments import experiment_rig
-from bridge.host_link import HostLink, Pacer
-from bridge.node import NodeRuntime, open_virtual_buses, shutdown_all
+from bridge.experiments.registry import experiment_rig
+from bridge.runtime.host_link import HostLink, Pacer
+from bridge.runtime.node import NodeRuntime
+from bridge.transports.virtual import open_virtual_buses, shutdown_all
 from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Params
 from firmware_sim.pmac import Pmac
 from protocols.wires import Harness, thesis_harness

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import can
 import pytest
 
-from bridge.hub import HubServer
+from bridge.transports.hub import HubServer
 from tests.transport_fixtures import collect, drain
 
 CHANNEL = "bad"
@@ -230,7 +230,7 @@ def test_repeated_garbage_gets_the_client_disconnected(
     raw = RawClient(bench.port)
     raw.open_raw()
     address = raw.address
-    with caplog.at_level(logging.WARNING, logger="bridge.hub"):
+    with caplog.at_level(logging.WARNING, logger="bridge.transports.hub"):
         raw.send(b"junk>" * 40)
         replies = [raw.reply() for _ in range(17)]
         assert all(b"is not a command" in r for r in replies[:16])
@@ -266,7 +266,7 @@ def test_client_that_stops_reading_is_disconnected_and_the_others_keep_going(
         bench.receivers.append(late)
         got: list[list[can.Message]] = [[], [], []]
         sent = 0
-        with caplog.at_level(logging.WARNING, logger="bridge.hub"):
+        with caplog.at_level(logging.WARNING, logger="bridge.transports.hub"):
             while not any(d.peer == address for d in bench.hub.disconnects):
                 assert sent < 200_000, "the hub never dropped the client that stopped reading"
                 for _ in range(100):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import can
 
-from bridge.hub import HubServer
+from bridge.transports.hub import HubServer
 from tests.transport_fixtures import collect
 
 

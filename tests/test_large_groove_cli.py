@@ -7,9 +7,10 @@ from pathlib import Path
 
 import pytest
 
-from bridge.cli import main
-from bridge.experiments import experiment_rig, run_experiment
-from bridge.transport import Transport
+from bridge.cli.main import main
+from bridge.experiments.registry import experiment_rig
+from bridge.experiments.run import run_experiment
+from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError
 
 

@@ -106,7 +106,7 @@ def test_daq_yz_mode_predicts_the_deflection_along_the_measured_normal(gamma_deg
 
 @pytest.mark.parametrize("tool", ["3.0mm", "0.8mm"])
 def test_machine_result_does_not_depend_on_how_time_is_sliced(tool: str) -> None:
-    from bridge.experiments import experiment_rig
+    from bridge.experiments.registry import experiment_rig
 
     # start inside the material (rough: 50 µm deep; finish: on the stock at the bottom), servo at 0 V
     z0 = -50.0 if tool == "3.0mm" else -600.0 + 30.0

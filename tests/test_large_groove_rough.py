@@ -5,8 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bridge.experiments import experiment_rig
-from bridge.large_groove import run_large_groove, section_error
+from bridge.experiments.large_groove import section_error
+from bridge.experiments.large_groove_figures import run_large_groove
+from bridge.experiments.registry import experiment_rig
 
 
 def test_rough_pass_section_matches_the_quasi_static_stock_of_the_finish_pass() -> None:

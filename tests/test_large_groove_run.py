@@ -8,7 +8,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from bridge.large_groove import run_large_groove, section_error
+from bridge.experiments.large_groove import section_error
+from bridge.experiments.large_groove_figures import run_large_groove
 
 #: stop the finish program at 1.25 s: the sweep (from 0.36 s, 80°/s) has reached γ ≈ +8°
 STOP_S = 1.25

@@ -1,4 +1,4 @@
-"""bridge.mcap_io: lossless round trip, recorder channels, truncated and foreign files, signals."""
+"""bridge.recording.mcap_io: lossless round trip, recorder channels, truncated and foreign files, signals."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
-from bridge.mcap_io import (
+from bridge.recording.mcap_io import (
     FRAME_SCHEMA_NAME,
     McapFormatError,
     McapReader,
@@ -215,7 +215,7 @@ def test_missing_file(tmp_path: Path) -> None:
 
 CHILD = r"""
 import sys, can
-from bridge.mcap_io import McapRecorder, terminate_as_interrupt
+from bridge.recording.mcap_io import McapRecorder, terminate_as_interrupt
 path = sys.argv[1]
 with terminate_as_interrupt(), McapRecorder(path, chunk_bytes=4096) as rec:
     i = 0

@@ -15,7 +15,7 @@ import can
 import pytest
 from _traffic import thesis_frames
 
-from bridge.mcap_io import McapTruncatedWarning
+from bridge.recording.mcap_io import McapTruncatedWarning
 from protocols.decode import FrameDecoder
 from protocols.wires import thesis_harness
 
@@ -94,8 +94,8 @@ def test_cantools_decodes_candump_of_our_traffic_with_our_dbc(tmp_path: Path) ->
 
 
 def test_can_logger_records_from_the_hub(tmp_path: Path) -> None:
-    hub_mod = pytest.importorskip("bridge.hub")
-    pytest.importorskip("bridge.hub_interface")
+    hub_mod = pytest.importorskip("bridge.transports.hub")
+    pytest.importorskip("bridge.transports.hub_client")
     out = tmp_path / "trace.mcap"
     msgs = [m for m in thesis_frames(0.004) if m.channel == "sensor"]
     with hub_mod.HubServer(port=0) as hub:

@@ -1,4 +1,4 @@
-"""bridge.monitor: rates, loads and errors from frame timestamps; the CLI run on a virtual bus."""
+"""bridge.diagnostics.monitor: rates, loads and errors from frame timestamps; the CLI run on a virtual bus."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import can
 import pytest
 from _traffic import thesis_frames
 
-from bridge.busload import bus_loads
-from bridge.monitor import MonitorState, run_monitor
+from bridge.diagnostics.monitor import MonitorState, run_monitor
+from protocols.busload import bus_loads
 from protocols.wires import thesis_harness
 
 
@@ -75,7 +75,7 @@ def test_run_monitor_on_a_virtual_bus() -> None:
 
 
 def test_monitor_cli_once_on_a_virtual_bus(capsys: pytest.CaptureFixture[str]) -> None:
-    from bridge.cli import main
+    from bridge.cli.main import main
 
     assert main(["monitor", "-i", "virtual", "-c", "mon-cli", "--once", "--duration", "0.05"]) == 0
     out = capsys.readouterr().out

@@ -14,7 +14,8 @@ import can
 import numpy as np
 import pytest
 
-from bridge.node import InputTimeout, NodeError, NodeRuntime, run_cooperative
+from bridge.runtime.node import InputTimeout, NodeError, NodeRuntime
+from bridge.runtime.schedulers import run_cooperative
 from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Params
 from protocols.frames import Command, Control, Mode
 from protocols.wires import BusSpec, EventFrame, EventKind, Harness, StreamWire, WireKind

@@ -1,4 +1,4 @@
-"""Real-time mode (bridge/realtime.py): latest-value inputs, the shared epoch, faults survived.
+"""Real-time mode (bridge/runtime/realtime.py): latest-value inputs, the shared epoch, faults survived.
 
 The process tests run the thesis rig's three nodes in real time on a hub for about a second
 of wall time. Sleeping there is the point (the nodes follow the wall clock); no assertion
@@ -17,21 +17,15 @@ import can
 import numpy as np
 import pytest
 
-from bridge.experiments import experiment_rig
-from bridge.hardware import split_config
-from bridge.hub import HubServer
-from bridge.realtime import (
-    MIN_CYCLE_NS,
-    EpochGate,
-    RealtimeOptions,
-    RealtimeRuntime,
-    ReconnectingBus,
-    _LatestStream,
-    read_epoch,
-)
-from bridge.rig import Rig
-from bridge.run import node_command, run_rig
-from bridge.transport import Transport, hub_map
+from bridge.experiments.registry import experiment_rig
+from bridge.rig.config import Rig
+from bridge.rig.hardware import split_config
+from bridge.rig.orchestrate import node_command, run_rig
+from bridge.runtime.epoch import EpochGate, read_epoch
+from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime, _LatestStream
+from bridge.transports.busmap import Transport, hub_map
+from bridge.transports.hub import HubServer
+from bridge.transports.reconnect import ReconnectingBus
 from firmware_sim.pmac import LOG_COLUMNS
 from protocols.frames import EventCodec, Fault, FaultCode
 from protocols.wires import Node
@@ -253,7 +247,7 @@ def test_realtime_rig_on_a_hub_at_another_loopback_address(tmp_path: Path) -> No
 
 def test_cli_refuses_real_time_in_one_process_and_hardware_without_real_time(
         tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from bridge.cli import main
+    from bridge.cli.main import main
 
     assert main(["run", "linear-groove", "--realtime", "--transport", "virtual", "--quiet"]) == 2
     assert "--transport hub" in capsys.readouterr().err

@@ -1,4 +1,4 @@
-"""Run recordings (bridge.recording): what is in the file, read back exactly, robustness."""
+"""Run recordings (bridge.recording.recorder): what is in the file, read back exactly, robustness."""
 
 from __future__ import annotations
 
@@ -18,17 +18,15 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from bridge.analysis import logs_hash, profile_hash, run_data, summarize
-from bridge.experiments import EXPERIMENTS, experiment_rig
-from bridge.mcap_io import (
-    McapFormatError,
-    McapReader,
-    McapRecorder,
-    McapTruncatedWarning,
-)
-from bridge.recording import FrameListener, RecordingError, RunRecorder, load_recording
-from bridge.run import run_rig
-from bridge.transport import BusMap, Transport
+from bridge.analysis.groove import profile_hash, run_data, summarize
+from bridge.analysis.hashing import logs_hash
+from bridge.experiments.registry import EXPERIMENTS, experiment_rig, load_recording
+from bridge.recording.format import RecordingError
+from bridge.recording.mcap_io import McapFormatError, McapReader, McapRecorder, McapTruncatedWarning
+from bridge.recording.recorder import RunRecorder
+from bridge.rig.orchestrate import run_rig
+from bridge.transports.busmap import BusMap, Transport
+from bridge.transports.listener import FrameListener
 from protocols.decode import FrameDecoder, StreamIndexTracker
 from tests._recording_wait import wait_for_frames
 
@@ -210,7 +208,7 @@ def test_truncated_recording_says_what_is_lost(recorded: dict[str, Any], tmp_pat
 @pytest.mark.parametrize("writer", ["thread", "process"])
 def test_full_queue_blocks_instead_of_dropping(tmp_path: Path, writer: str, monkeypatch: pytest.MonkeyPatch) -> None:
     """A stalled writer makes on_frame wait (back-pressure); nothing is lost."""
-    import bridge.recording as recording
+    import bridge.recording.recorder as recording
 
     gate = threading.Event()
     if writer == "thread":  # stall the writer thread at its next batch
@@ -266,8 +264,8 @@ def test_writer_closes_the_file_when_the_run_process_dies(tmp_path: Path) -> Non
     path = tmp_path / "orphan.mcap"
     code = (
         "import can, os\n"
-        "from bridge.experiments import experiment_rig\n"
-        "from bridge.recording import RunRecorder\n"
+        "from bridge.experiments.registry import experiment_rig\n"
+        "from bridge.recording.recorder import RunRecorder\n"
         "rig = experiment_rig('linear-groove')\n"
         f"rec = RunRecorder({str(path)!r}, rig, experiment='linear-groove', batch_frames=10, writer='process')\n"
         "hb = rig.harness.event('heartbeat_pmac')\n"
@@ -374,7 +372,7 @@ def test_fast_chunk_builder_writes_mcaps_own_bytes() -> None:
 
     from mcap.writer import Writer
 
-    from bridge.recording import _use_fast_chunks
+    from bridge.recording.recorder import _use_fast_chunks
 
     def write(fast: bool) -> bytes:
         buf = io.BytesIO()

@@ -1,4 +1,4 @@
-"""Run recordings across processes: the orchestrator's listener on the hub (bridge.recording)."""
+"""Run recordings across processes: the orchestrator's listener on the hub (bridge.recording.recorder)."""
 
 from __future__ import annotations
 
@@ -12,10 +12,10 @@ from typing import Any
 
 from mcap.reader import make_reader
 
-from bridge.experiments import run_experiment
-from bridge.mcap_io import McapReader
-from bridge.recording import load_recording
-from bridge.transport import Transport
+from bridge.experiments.registry import load_recording
+from bridge.experiments.run import run_experiment
+from bridge.recording.mcap_io import McapReader
+from bridge.transports.busmap import Transport
 from tests._recording_wait import wait_for_frames
 
 REPO = Path(__file__).resolve().parents[1]

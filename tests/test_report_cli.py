@@ -13,13 +13,19 @@ import pytest
 from mcap.reader import make_reader
 from scipy import stats
 
-from bridge.analysis import RunData, run_data
-from bridge.cli import main
-from bridge.correlation import VARIABLES, cross_correlation_table, pearson, resample, time_of_x
-from bridge.experiments import run_experiment
-from bridge.mcap_io import McapRecorder
-from bridge.recording import load_recording
-from bridge.transport import Transport
+from bridge.analysis.correlation import (
+    VARIABLES,
+    cross_correlation_table,
+    pearson,
+    resample,
+    time_of_x,
+)
+from bridge.analysis.groove import RunData, run_data
+from bridge.cli.main import main
+from bridge.experiments.registry import load_recording
+from bridge.experiments.run import run_experiment
+from bridge.recording.mcap_io import McapRecorder
+from bridge.transports.busmap import Transport
 
 
 @pytest.fixture(scope="module")
@@ -98,7 +104,7 @@ def test_compare_overlays_recordings_and_report_dirs(runs: dict[str, Any], tmp_p
 
 
 def test_profile_csv_round_trip(runs: dict[str, Any], tmp_path: Path) -> None:
-    from bridge.cmd_report import read_profile_csv, write_profile_csv
+    from bridge.experiments.reports import read_profile_csv, write_profile_csv
 
     r = load_recording(runs["deflection"][0])
     d = run_data(r.rig, r.require_run())

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import pytest
 
-from bridge.experiments import EXPERIMENTS, experiment_rig
-from bridge.run import node_command
-from bridge.transport import BusMap
+from bridge.experiments.registry import EXPERIMENTS, experiment_rig
+from bridge.rig.orchestrate import node_command
+from bridge.transports.busmap import BusMap
 
 
 @pytest.mark.parametrize(("written", "rebuilt"), [

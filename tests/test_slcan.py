@@ -19,7 +19,7 @@ from collections.abc import Iterator
 import can
 import pytest
 
-from bridge.slcan_adapter import SlcanAdapter, SlcanSession
+from bridge.transports.slcan_adapter import SlcanAdapter, SlcanSession
 from protocols.slcan import (
     BEL,
     CommandKind,
@@ -118,7 +118,7 @@ def test_our_codec_agrees_with_python_can_slcan(msg: can.Message) -> None:
         written = port.read(port.in_waiting)
         cmd = parse_command(written[:-1])  # python-can's encoding parses as our transmit command
         assert cmd.kind is CommandKind.TRANSMIT and cmd.frame is not None
-        from bridge.slcan_adapter import frame_from_message
+        from bridge.transports.slcan_adapter import frame_from_message
 
         ours = frame_from_message(msg)
         assert cmd.frame == ours

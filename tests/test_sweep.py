@@ -13,9 +13,9 @@ from pathlib import Path
 
 import pytest
 
-from bridge.cli import main
-from bridge.experiments import run_experiment
-from bridge.sweep import (
+from bridge.cli.main import main
+from bridge.experiments.run import run_experiment
+from bridge.sweep.runner import (
     SweepError,
     make_spec,
     parse_grid,
@@ -25,7 +25,7 @@ from bridge.sweep import (
     write_plots,
     write_tables,
 )
-from bridge.transport import Transport
+from bridge.transports.busmap import Transport
 
 DURATION_S = 0.3
 

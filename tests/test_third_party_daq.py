@@ -18,13 +18,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.experiments import experiment_rig
-from bridge.hardware import parse_hardware
-from bridge.hub import HubServer
-from bridge.realtime import RealtimeOptions
-from bridge.rig import Rig
-from bridge.run import RunOutput, run_rig
-from bridge.transport import Transport
+from bridge.experiments.registry import experiment_rig
+from bridge.rig.config import Rig
+from bridge.rig.hardware import parse_hardware
+from bridge.rig.orchestrate import run_rig
+from bridge.runtime.realtime import RealtimeOptions
+from bridge.runtime.results import RunOutput
+from bridge.transports.busmap import Transport
+from bridge.transports.hub import HubServer
 from protocols.dbc import generate_dbc
 
 STANDIN = Path(__file__).resolve().parent / "third_party" / "daq_standin.py"
@@ -120,7 +121,7 @@ def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(t
 #: the frames the DAQ reads (like an acceptance filter), so the serial line carries what it can.
 _ADAPTERS = """
 import sys, can
-from bridge.slcan_adapter import SlcanAdapter
+from bridge.transports.slcan_adapter import SlcanAdapter
 port, force_id, control_ids = int(sys.argv[1]), int(sys.argv[2]), [int(i) for i in sys.argv[3].split(",")]
 sensor = can.Bus(interface="hilbridge", channel="sensor", port=port, fd=True,
                  can_filters=[{"can_id": force_id, "can_mask": 0x7FF}])

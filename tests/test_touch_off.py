@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from bridge.experiments import experiment_rig
-from bridge.run import run_rig
-from bridge.transport import Transport
+from bridge.experiments.registry import experiment_rig
+from bridge.rig.orchestrate import run_rig
+from bridge.transports.busmap import Transport
 
 
 def _run(values: dict[str, object], duration_s: float, compensation: str = "none"):  # type: ignore[no-untyped-def]
@@ -53,7 +53,7 @@ def test_depth_law_backs_away_more_from_a_harder_start_contact(comp: str) -> Non
 
 
 def test_a_program_without_a_groove_still_gets_a_summary(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from bridge.experiments import run_experiment
+    from bridge.experiments.run import run_experiment
 
     s = run_experiment("linear-groove", transport=Transport.DIRECT, values={"pmac.program": "touch-off"},
                        duration_s=1.6, report_dir=tmp_path / "rep")

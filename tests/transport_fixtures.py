@@ -17,8 +17,8 @@ from dataclasses import dataclass, field
 
 import can
 
-from bridge.hub import HubServer
-from bridge.slcan_adapter import SlcanAdapter
+from bridge.transports.hub import HubServer
+from bridge.transports.slcan_adapter import SlcanAdapter
 
 _counter = itertools.count()
 

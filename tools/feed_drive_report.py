@@ -11,7 +11,7 @@ forming = ASPIF) and writes, in the paper's figure order:
 
 and prints the summaries as JSON (``--json FILE`` saves them). ``--sensitivity`` adds the
 table of structural alternatives (docs, §"Sensitivity"). ``--runtime node`` runs through
-``bridge.run.run_rig`` (python-can virtual buses, the node runtime) instead of the bus-free
+``bridge.rig.orchestrate.run_rig`` (python-can virtual buses, the node runtime) instead of the bus-free
 lock-step runner; the numbers are identical.
 
     python tools/feed_drive_report.py                       # step runs, plots (~10 s)
@@ -38,18 +38,15 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from firmware_sim.base import ParamValue
-from firmware_sim.cascade import (
-    EXPERIMENT_VALUES,
+from bridge.analysis.feed_drive import (
     OSCILLATION_HIGHPASS_HZ,
-    CascadeController,
     _highpass,
     feed_drive_summary,
     hemisphere_summary,
-    rig_params,
-    run_bus_free,
     velocity_step_summary,
 )
+from firmware_sim.base import ParamValue
+from firmware_sim.cascade import EXPERIMENT_VALUES, CascadeController, rig_params, run_bus_free
 from firmware_sim.feed_drive import FeedDrive
 from protocols.feed_drive_wires import feed_drive_harness
 
@@ -64,9 +61,10 @@ def run(values: Mapping[str, ParamValue], runtime: str = "bus-free") -> tuple[Lo
     h = feed_drive_harness()
     t0 = time.perf_counter()
     if runtime == "node":
-        from bridge.rig import RigSpec, make_rig
-        from bridge.run import run_rig
-        from bridge.transport import Transport
+        from bridge.rig.config import make_rig
+        from bridge.rig.orchestrate import run_rig
+        from bridge.rig.specs import RigSpec
+        from bridge.transports.busmap import Transport
 
         spec = RigSpec("feed-drive", {"pmac": "firmware_sim.cascade:CascadeController",
                                       "feed_drive": "firmware_sim.feed_drive:FeedDrive"}, lambda p: h)

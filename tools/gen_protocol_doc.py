@@ -4,7 +4,7 @@
     python tools/gen_protocol_doc.py --check    # exit 1 if either is out of date
 
 Everything in the two files comes from protocols/wires.py (thesis_harness()),
-protocols/frames.py and bridge/busload.py; tests/test_dbc.py fails when the committed
+protocols/frames.py and protocols/busload.py; tests/test_dbc.py fails when the committed
 files differ from what this script generates.
 """
 
@@ -19,7 +19,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
-from bridge.busload import bus_loads, format_budget, frame_bits, frame_time_s  # noqa: E402
+from protocols.busload import bus_loads, format_budget, frame_bits, frame_time_s  # noqa: E402
 from protocols.dbc import generate_dbc  # noqa: E402
 from protocols.decode import EVENT_ENUMS, EVENT_LAYOUTS  # noqa: E402
 from protocols.frames import EVENT_FIELDS, EventCodec, StreamCodec  # noqa: E402
@@ -164,7 +164,7 @@ Little-endian, 8 bytes; `time_us` is the producer's time stamp in Âµs (modulo 2Â
 
 Following the Linux kernel's `can_frame_bits()` (include/linux/can/length.h), intermission
 (3 bits) included, worst-case stuffing = one stuff bit per 4 bits of the dynamically
-stuffed part (`bridge/busload.py` gives the formulas). With BRS, the arbitration field,
+stuffed part (`protocols/busload.py` gives the formulas). With BRS, the arbitration field,
 CRC delimiter, ACK, EOF and intermission run at the nominal bitrate, the rest at the data
 bitrate.
 

@@ -66,10 +66,10 @@ for _hz in SAMPLE_RATES:
 
 def run_one(name: str, out_dir: str) -> dict[str, Any]:
     """One run (in a worker process): summary plus the arrays the document needs."""
-    from bridge.analysis import run_data, summarize
-    from bridge.experiments import EXPERIMENTS, experiment_rig
-    from bridge.run import run_rig
-    from bridge.transport import Transport
+    from bridge.analysis.groove import run_data, summarize
+    from bridge.experiments.registry import EXPERIMENTS, experiment_rig
+    from bridge.rig.orchestrate import run_rig
+    from bridge.transports.busmap import Transport
 
     exp, comp, values, duration = RUNS[name]
     rig = experiment_rig(exp, compensation=comp, values=values, duration_s=duration)
@@ -118,7 +118,7 @@ def run_one(name: str, out_dir: str) -> dict[str, Any]:
              daq_captured=daq["daq_captured_n"][::10], daq_filtered=daq["daq_filtered_n"][::10],
              daq_raw=daq["daq_force_n"][::10, 2], t_true=t_true[::5], f_true=f_true[::5])
     try:
-        from bridge.correlation import cross_correlation_table
+        from bridge.analysis.correlation import cross_correlation_table
 
         extra["correlation"] = {row.key: row.r for row in cross_correlation_table(rig, d, out.logs)}
     except ImportError:

@@ -1,0 +1,175 @@
+"""Run reports: PNG plots in the thesis's style and a ``report.md`` summary.
+
+Plots (each with units and a legend):
+
+* ``profile.png`` — desired and measured groove profile along x (Fig. 24/26 style),
+  with the uncompensated reference when one is given (``hilbridge compare``);
+* ``error.png`` — profile error along x (Fig. 25/28 style);
+* ``forces.png`` — the DAQ's chain: unfiltered F_z, Butterworth, captured maximum,
+  first-order filtered (Fig. 15/41 style), plus what the PMAC read at 752 Hz;
+* ``busload.png`` — load of every bus over time (10 ms windows) against its ceiling.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+from bridge.analysis.groove import RunData
+
+STYLE: dict[str, Any] = {"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 9, "legend.fontsize": 8}
+
+
+def save_figure(fig: Any, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def plot_profiles(path: Path, runs: Sequence[tuple[str, RunData]], title: str) -> None:
+    with plt.rc_context(STYLE):  # type: ignore[arg-type]
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        first = runs[0][1]
+        ax.plot(first.x_mm, -first.desired_depth_um, "k--", lw=1.2, label="desired")
+        for label, d in runs:
+            ax.plot(d.x_mm, -d.measured_depth_um, lw=1.0, label=f"measured: {label}")
+        ax.set_xlabel("x along the groove [mm]")
+        ax.set_ylabel("surface height [µm]")
+        ax.set_title(title)
+        ax.legend(loc="lower left")
+        save_figure(fig, path)
+
+
+def plot_errors(path: Path, runs: Sequence[tuple[str, RunData]], title: str) -> None:
+    with plt.rc_context(STYLE):  # type: ignore[arg-type]
+        fig, ax = plt.subplots(figsize=(7, 3.2))
+        for label, d in runs:
+            ax.plot(d.x_mm, d.error_um, lw=1.0,
+                    label=f"{label}: max |e| {np.max(np.abs(d.error_um)):.1f} µm")
+        ax.axhline(0, color="k", lw=0.6)
+        ax.set_xlabel("x along the groove [mm]")
+        ax.set_ylabel("profile error (desired − measured depth) [µm]")
+        ax.set_title(title)
+        ax.legend(loc="best")
+        save_figure(fig, path)
+
+
+def _envelope(t: np.ndarray, f: np.ndarray, window_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum of ``f`` in consecutive windows (to show a peak envelope over a whole run)."""
+    if len(t) == 0:
+        return t, f
+    k = np.floor((t - t[0]) / window_s).astype(int)
+    n = int(k.max()) + 1
+    out = np.full(n, -np.inf)
+    np.maximum.at(out, k, f)
+    return t[0] + (np.arange(n) + 0.5) * window_s, out
+
+
+def plot_forces(path: Path, d: RunData, title: str, window_s: tuple[float, float] | None = None) -> None:
+    """Whole run (``window_s`` None): peak envelope and filtered forces; else the chain in detail."""
+    with plt.rc_context(STYLE):  # type: ignore[arg-type]
+        fig, ax = plt.subplots(figsize=(7, 3.6))
+        if window_s is None:
+            if "raw" in d.forces:
+                t, f = d.forces["raw"]
+                ax.plot(*_envelope(t, f, 0.006), lw=0.8, color="0.6", label="peak per revolution (DAQ A/D)")
+            if "captured" in d.forces:
+                t, f = d.forces["captured"]
+                ax.plot(*_envelope(t, f, 0.006), lw=1.0, label="captured maximum (per revolution)")
+            for key, label in (("filtered", "DAQ first-order filtered"), ("pmac_filtered", "PMAC filtered (eq. 7)")):
+                if key in d.forces:
+                    ax.plot(*d.forces[key], lw=1.4, label=label)
+            ax.set_title(title + ": forces over the run (Fig. 27/38 style)")
+        else:
+            for key, label, style in (
+                ("raw", "unfiltered F_z (DAQ A/D)", dict(lw=0.6, alpha=0.7)),
+                ("butter", "Butterworth", dict(lw=0.9)),
+                ("captured", "captured maximum", dict(lw=1.3)),
+                ("filtered", "first-order filtered", dict(lw=1.4)),
+            ):
+                series = d.forces.get(key)
+                if series is not None:
+                    t, f = series
+                    sel = _window(t, window_s)
+                    ax.plot(t[sel], f[sel], label=label, **style)  # type: ignore[arg-type]
+            if "pmac_read" in d.forces:
+                t, f = d.forces["pmac_read"]
+                sel = _window(t, window_s)
+                ax.plot(t[sel], f[sel], "o", ms=4, label="PMAC A/D read at 752 Hz")
+            ax.set_title(title + f": the DAQ chain over {1000 * (window_s[1] - window_s[0]):.0f} ms (Fig. 15/41 style)")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("F_z [N]")
+        ax.legend(loc="upper left", fontsize=7)
+        save_figure(fig, path)
+
+
+def _window(t: np.ndarray, window_s: tuple[float, float] | None) -> np.ndarray:
+    if window_s is None:
+        return np.ones(len(t), dtype=bool)
+    return (t >= window_s[0]) & (t < window_s[1])
+
+
+def plot_busload(path: Path, d: RunData, ceilings: Mapping[str, float]) -> None:
+    with plt.rc_context(STYLE):  # type: ignore[arg-type]
+        fig, ax = plt.subplots(figsize=(7, 3.0))
+        for bus, (t, load) in d.bus_load.items():
+            line = ax.plot(t, 100 * load, lw=1.0, label=f"{bus} (mean {100 * np.mean(load):.1f} %)")
+            if bus in ceilings:
+                ax.axhline(100 * ceilings[bus], ls=":", color=line[0].get_color(), lw=0.8)
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("bus load [%] (worst-case stuffing)")
+        ax.set_ylim(0, 100)
+        ax.set_title("bus load per 10 ms window (dotted: ceiling)")
+        ax.legend(loc="upper right")
+        save_figure(fig, path)
+
+
+def write_report(out: Path, experiment: Any, rig: Any, run: Any, summary: Mapping[str, Any],
+                 reference: RunData | None = None) -> Path:
+    """Write every plot and ``report.md`` for one run into ``out``."""
+    from bridge.analysis.groove import run_data
+
+    out.mkdir(parents=True, exist_ok=True)
+    d = run_data(rig, run)
+    label = f"{summary.get('compensation', '')}".strip() or "run"
+    runs = [(label, d)] + ([("reference", reference)] if reference is not None else [])
+    title = f"{summary.get('experiment')} — {label}"
+    plot_profiles(out / "profile.png", runs, title)
+    plot_errors(out / "error.png", runs, title)
+    if d.forces:
+        plot_forces(out / "forces.png", d, title)
+        mid = float(summary.get("sim_time_s", 1.0)) * 0.75
+        plot_forces(out / "forces_detail.png", d, title, window_s=(mid, mid + 0.03))
+    if d.bus_load:
+        plot_busload(out / "busload.png", d, {b.name: b.ceiling for b in rig.harness.buses})
+    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    md = [f"# {title}", "", "| quantity | value |", "|---|---|"]
+    for k, v in summary.items():
+        if isinstance(v, dict | list):
+            continue
+        md.append(f"| `{k}` | {_fmt(v)} |")
+    md += ["", "## Bus load (modelled from the harness, worst-case stuffing)", "",
+           "| bus | frames/s | load % | frames sent in the run |", "|---|---|---|---|"]
+    for bus, info in summary.get("bus_load", {}).items():
+        md.append(f"| {bus} | {info['frames_per_s']:.0f} | {100 * info['load']:.1f} | "
+                  f"{summary.get('frames', {}).get(bus, '')} |")
+    md += ["", "## Plots", ""]
+    for png in ("profile", "error", "forces", "forces_detail", "busload"):
+        if (out / f"{png}.png").exists():
+            md.append(f"![{png}]({png}.png)")
+    (out / "report.md").write_text("\n".join(md) + "\n")
+    return out / "report.md"
+
+
+def _fmt(v: Any) -> str:
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)

@@ -1,0 +1,32 @@
+"""``hilbridge compare``."""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+from pathlib import Path
+
+from bridge.cli.common import fail
+from bridge.experiments.reports import ReportError, compare_runs
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    c = sub.add_parser("compare", help="overlay the profiles and errors of several runs")
+    c.add_argument("runs", nargs="+", metavar="RUN",
+                   help="a .mcap recording, a `hilbridge report`/`run --report` directory or a summary JSON")
+    c.add_argument("-o", "--out", type=Path, default=Path("compare"), metavar="DIR",
+                   help="output directory (default ./compare)")
+    c.add_argument("--label", action="append", default=[], metavar="TEXT",
+                   help="legend label of each RUN, in order (default: experiment, compensation, file name)")
+    c.set_defaults(func=cmd_compare)
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            md = compare_runs(args.runs, args.out, args.label)
+    except ReportError as exc:
+        return fail(str(exc))
+    print(md)
+    return 0

@@ -1,0 +1,29 @@
+"""``hilbridge report``."""
+
+from __future__ import annotations
+
+import argparse
+import warnings
+from pathlib import Path
+
+from bridge.cli.common import fail
+from bridge.experiments.reports import ReportError, report_recording
+
+
+def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser("report", help="a run's plots, summary and cross-correlation table from its recording")
+    p.add_argument("recording", type=Path, metavar="FILE.mcap", help="a recording of `hilbridge run --record`")
+    p.add_argument("-o", "--out", type=Path, metavar="DIR",
+                   help="output directory (default: FILE-report next to the file)")
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # truncation is reported by _usable_run, once
+            md = report_recording(args.recording, args.out)
+    except ReportError as exc:
+        return fail(str(exc))
+    print(md)
+    return 0

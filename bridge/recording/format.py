@@ -1,0 +1,51 @@
+"""The run-recording format: metadata names, attachment names, note channel and levels."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    pass
+
+
+RUN_FORMAT = "hilbridge.run.v1"
+SIGNAL_BLOCK_SCHEMA_PREFIX = "hilbridge.signal_block."
+NOTE_TOPIC = "/notes"
+NOTE_SCHEMA_NAME = "foxglove.Log"  # Foxglove's Log panel shows these
+NOTE_SCHEMA: dict[str, Any] = {
+    "title": NOTE_SCHEMA_NAME,
+    "description": "A note of a node runtime (program step, mode change, fault, input ended), in virtual time",
+    "type": "object",
+    "properties": {
+        "timestamp": {"type": "object", "title": "time", "properties": {
+            "sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
+        "level": {"type": "integer", "description": "2 INFO, 3 WARNING (saturation, timeouts), 4 ERROR (faults)"},
+        "message": {"type": "string"},
+        "name": {"type": "string", "description": "node"},
+        "file": {"type": "string"},
+        "line": {"type": "integer", "minimum": 0},
+        "t_s": {"type": "number", "description": "virtual time of the note, s"},
+    },
+    "required": ["timestamp", "level", "message", "name", "file", "line"],
+}
+#: Words that make a note a warning or an error in the Log panel (display only).
+_WARN_WORDS = ("saturat", "timeout", "timed out", "watchdog", "lost", "overrun")
+_ERROR_WORDS = ("fault", "abort", "error")
+
+
+def note_level(text: str) -> int:
+    """foxglove.Log level of a runtime note: 4 ERROR, 3 WARNING, 2 INFO (by its words)."""
+    low = text.lower()
+    if any(w in low for w in _ERROR_WORDS):
+        return 4
+    if any(w in low for w in _WARN_WORDS):
+        return 3
+    return 2
+
+
+LOGS_PREFIX = "logs/"
+LOGS_SUFFIX = ".npz.zst"
+
+
+class RecordingError(ValueError):
+    """A recording that cannot be used for what was asked (names the file and what is missing)."""

@@ -1,0 +1,125 @@
+"""Rig configuration: every parameter with its key, unit and range; the harness it implies.
+
+A rig is a set of devices (node name -> :class:`~firmware_sim.base.Device` class), the
+parameters they declare plus the rig's own (buses, links, seed), and the harness
+built from those parameters. Configs are TOML; nested tables flatten to dotted keys::
+
+    seed = 3
+    [pmac]
+    loop_hz = 752
+    compensation = "deflection"
+    [daq]
+    sample_hz = 10000
+
+An unknown key or an out-of-range value is refused, naming the key and the range.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from bridge.rig.specs import THESIS_RIG, RigSpec, load_class
+from firmware_sim.base import Device, ParamError, Params, ParamValue
+from protocols.wires import Harness
+
+
+def flatten(table: Mapping[str, Any], prefix: str = "") -> dict[str, ParamValue]:
+    """Nested TOML tables to dotted keys (``{"pmac": {"loop_hz": 752}}`` -> ``pmac.loop_hz``)."""
+    out: dict[str, ParamValue] = {}
+    for k, v in table.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, Mapping):
+            out.update(flatten(v, key + "."))
+        elif isinstance(v, list):
+            raise ParamError(f"{key}: lists are not parameters (got {v!r})")
+        else:
+            out[key] = v
+    return out
+
+
+def parse_sets(items: Iterable[str]) -> dict[str, str]:
+    """``key=value`` strings (from ``--set``) to a dict; refuse anything else clearly."""
+    out: dict[str, str] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key.strip():
+            raise ParamError(f"--set expects key=value, got {item!r} (e.g. --set pmac.loop_hz=752)")
+        out[key.strip()] = value.strip()
+    return out
+
+
+@dataclass
+class Rig:
+    """Validated parameters and the harness they imply."""
+
+    spec: RigSpec
+    params: Params
+    harness: Harness
+    #: the experiment whose presets built this rig ("" for a bare rig)
+    experiment: str = ""
+
+    def make_device(self, node: str) -> Device:
+        if node not in self.spec.devices:
+            raise ParamError(f"rig {self.spec.name!r} has no node {node!r} (nodes: {', '.join(self.spec.devices)})")
+        cls = load_class(self.spec.devices[node])
+        return cls(self.params, self.harness)
+
+    def to_toml(self) -> str:
+        """Every parameter, flat, as TOML (what node processes are started with)."""
+        lines = [f"# hilbridge rig {self.spec.name}"]
+        for k, v in sorted(self.params.as_dict().items()):
+            lines.append(f'"{k}" = {_toml_value(v)}')
+        return "\n".join(lines) + "\n"
+
+
+def _toml_value(v: ParamValue) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int | float):
+        return repr(v)
+    return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def make_rig(
+    spec: RigSpec = THESIS_RIG,
+    *,
+    presets: Mapping[str, ParamValue] | None = None,
+    config: Path | str | None = None,
+    values: Mapping[str, ParamValue] | None = None,
+    seed: int | None = None,
+    experiment: str = "",
+) -> Rig:
+    """Rig from defaults, then ``presets`` (an experiment's), a TOML file, explicit values, the seed.
+
+    ``experiment`` names the experiment the presets belong to (node processes get it)."""
+    decls = spec.declarations()
+    merged: dict[str, ParamValue] = dict(presets or {})
+    if config is not None:
+        path = Path(config)
+        try:
+            with path.open("rb") as fh:
+                table = tomllib.load(fh)
+        except FileNotFoundError:
+            raise ParamError(f"config file {path} does not exist") from None
+        except tomllib.TOMLDecodeError as exc:
+            raise ParamError(f"config file {path} is not valid TOML: {exc}") from None
+        if "seed" in table:
+            table["run.seed"] = table.pop("seed")
+        merged.update(flatten(table))
+    merged.update(values or {})
+    if seed is not None:
+        merged["run.seed"] = seed
+    params = Params(decls, merged)
+    # One seed drives every device's random streams unless a device seed was set explicitly.
+    for key in params.decls:
+        if key.endswith(".seed") and key != "run.seed" and key not in merged:
+            params.set(key, params["run.seed"])
+    try:
+        harness = spec.harness(params)
+    except ValueError as exc:
+        raise ParamError(f"the parameters give an invalid harness: {exc}") from exc
+    return Rig(spec, params, harness, experiment)

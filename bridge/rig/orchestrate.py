@@ -1,0 +1,267 @@
+"""Running a rig: every node in one process, or each node in its own process.
+
+``run_rig`` is what ``hilbridge run`` calls. In-process runs put the nodes on
+python-can ``virtual`` buses and schedule them cooperatively; multi-process runs start
+``hilbridge node`` once per device against a hub (started here if needed) or vcan.
+Either way the devices exchange only CAN frames, and virtual time makes the result
+bit-identical.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import itertools
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from bridge.rig.config import Rig
+from bridge.runtime.node import NodeRuntime
+from bridge.runtime.results import Logs, RunError, RunOutput
+from bridge.runtime.schedulers import run_shared_bus
+from bridge.transports.busmap import BusMap, Transport, hub_map, socketcan_map, vcan_reason
+from bridge.transports.virtual import shutdown_all
+
+_RUN_COUNTER = itertools.count()
+
+
+def resolve_transport(transport: Transport) -> Transport:
+    if transport is not Transport.AUTO:
+        return transport
+    return Transport.SOCKETCAN if vcan_reason() is None else Transport.HUB
+
+
+def run_rig(
+    rig: Rig,
+    transport: Transport = Transport.VIRTUAL,
+    *,
+    progress: Callable[[float], None] | None = None,
+    on_frame: Callable[[str, Any, bool], None] | None = None,
+    workdir: Path | None = None,
+    hub_address: tuple[str, int] | None = None,
+    vcan_channel: str = "vcan0",
+    realtime: Any = False,
+    hardware: Any = None,
+) -> RunOutput:
+    """Run every node of ``rig`` until they finish.
+
+    ``on_frame(bus_name, msg, True)`` is called once for every frame a node sends: in
+    process by the sending node, across processes by a listener on every bus in this
+    process (:class:`bridge.transports.listener.FrameListener`), started before the nodes.
+
+    ``realtime``: every node paced by the wall clock from one shared epoch
+    (:mod:`bridge.runtime.realtime`; True, or a :class:`bridge.runtime.realtime.RealtimeOptions`); ``hardware`` (:class:`bridge.rig.hardware.Hardware`): devices on
+    their own interfaces, or ``external`` (not started).
+    """
+    transport = resolve_transport(transport)
+    rt = {"realtime": realtime, "hardware": hardware}
+    if hardware is not None:
+        hardware.check(rig.harness, list(rig.spec.devices))
+        if hardware.devices and not realtime:
+            raise RunError("a [hardware] table (devices on interfaces or external) needs real time: realtime=True")
+    if realtime and transport in (Transport.VIRTUAL, Transport.DIRECT):
+        raise RunError("real time runs every node in its own process: use the hub or socketcan transport")
+    if transport is Transport.VIRTUAL:
+        return _run_in_process(rig, progress, on_frame)
+    if transport is Transport.DIRECT:
+        return _run_in_process(rig, progress, on_frame, direct=True)
+    if transport is Transport.SOCKETCAN:
+        reason = vcan_reason(vcan_channel)
+        if reason is not None:
+            raise RunError(f"--transport socketcan: {reason}. Create it with `modprobe vcan && ip link add dev "
+                           f"{vcan_channel} type vcan && ip link set {vcan_channel} mtu 72 up`, or use --transport hub")
+        return _run_processes(rig, socketcan_map(rig.harness, vcan_channel), transport, progress, workdir,
+                              on_frame, **rt)
+    if hub_address is not None:
+        return _run_processes(rig, hub_map(rig.harness, *hub_address), transport, progress, workdir, on_frame,
+                              **rt)
+    from bridge.transports.hub import HubServer
+
+    hub = HubServer(host="127.0.0.1", port=0)
+    port = hub.start()
+    try:
+        return _run_processes(rig, hub_map(rig.harness, "127.0.0.1", port), transport, progress, workdir,
+                              on_frame, **rt)
+    finally:
+        hub.stop()
+
+
+def _run_in_process(rig: Rig, progress: Callable[[float], None] | None,
+                    on_frame: Callable[[str, Any, bool], None] | None, direct: bool = False) -> RunOutput:
+    import can
+
+    from bridge.transports.direct import DirectBus
+
+    prefix = f"hilbridge-{os.getpid()}-{next(_RUN_COUNTER)}-"
+    runtimes: list[NodeRuntime] = []
+    # One python-can virtual bus per harness bus, shared by the nodes: the scheduler reads
+    # each frame once and fans it out to every node but its producer.
+    shared: dict[str, Any] = {
+        b.name: DirectBus(b.name) if direct else
+        can.Bus(interface="virtual", channel=prefix + b.name, receive_own_messages=True)
+        for b in rig.harness.buses
+    }
+    t0 = time.perf_counter()
+    sent_only = _sent_only(on_frame)  # record each frame once, when its producer sends it
+    try:
+        for node in rig.spec.devices:
+            buses = {name: shared[name] for name in rig.harness.buses_of(node)}
+            rt = NodeRuntime(rig.make_device(node), rig.harness, buses,
+                             input_timeout_s=rig.params.f("run.input_timeout_s"),
+                             heartbeat_hz=rig.params.f("node.heartbeat_hz"), on_frame=sent_only)
+            runtimes.append(rt)
+        last = [0.0]
+
+        def tick(t_ns: int) -> None:
+            if progress is not None and t_ns / 1e9 - last[0] >= 0.05:
+                last[0] = t_ns / 1e9
+                progress(t_ns / 1e9)
+
+        run_shared_bus(runtimes, list(shared.values()), rig.harness, progress=tick)
+    finally:
+        shutdown_all(shared.values())
+    wall = time.perf_counter() - t0
+    logs = {rt.name: rt.device.logs() for rt in runtimes}
+    stats = {rt.name: rt.stats() for rt in runtimes}
+    return RunOutput(Transport.DIRECT if direct else Transport.VIRTUAL, logs, stats, wall, max(rt.t_done_ns for rt in runtimes) / 1e9,
+                     frames={rt.name: rt.frames_sent for rt in runtimes})
+
+
+def _sent_only(on_frame: Callable[[str, Any, bool], None] | None) -> Callable[[str, Any, bool], None] | None:
+    if on_frame is None:
+        return None
+
+    def sent(bus: str, msg: Any, is_sent: bool) -> None:
+        if is_sent:
+            on_frame(bus, msg, True)
+
+    return sent
+
+
+def node_command(node: str, busmap: BusMap, config: Path, out: Path, progress: bool = False, *,
+                 realtime: Any = False, hardware_file: str | None = None, experiment: str | None = None) -> list[str]:
+    cmd = [sys.executable, "-m", "bridge.cli", "node", node, *busmap.cli_args(),
+           "--config", str(config), "--out", str(out)]
+    if experiment is not None:  # which rig (devices, harness) the config belongs to
+        cmd += ["--experiment", experiment]
+    if progress:
+        cmd.append("--progress")
+    if realtime:  # the epoch comes on stdin once every node is ready (bridge.runtime.epoch.EpochGate)
+        cmd += ["--realtime", "--epoch-ns", "-"]
+        if not isinstance(realtime, bool):  # bridge.runtime.realtime.RealtimeOptions
+            cmd += realtime.node_args(node)
+    if hardware_file is not None:
+        cmd += ["--hardware", hardware_file]
+    return cmd
+
+
+def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
+                   progress: Callable[[float], None] | None, workdir: Path | None,
+                   on_frame: Callable[[str, Any, bool], None] | None = None, *, realtime: Any = False,
+                   hardware: Any = None) -> RunOutput:
+    tmp = tempfile.TemporaryDirectory(prefix="hilbridge-run-") if workdir is None else None
+    wd = Path(tmp.name) if tmp is not None else Path(workdir)  # type: ignore[arg-type]
+    wd.mkdir(parents=True, exist_ok=True)
+    config = wd / "rig.toml"
+    config.write_text(rig.to_toml())
+    procs: dict[str, subprocess.Popen[str]] = {}
+    stderr_files = {}
+    t0 = time.perf_counter()
+    listener = None
+    try:
+        if on_frame is not None:  # a recorder: listen to every bus here, before the nodes start
+            from bridge.transports.listener import FrameListener
+
+            listener = FrameListener(busmap, rig.harness, on_frame)
+            listener.start()
+        from bridge.rig.hardware import Role
+
+        nodes = [n for n in rig.spec.devices if hardware is None or hardware.role(n) is not Role.EXTERNAL]
+        if not nodes:
+            raise RunError("every device is external: there is no node to start")
+        leader = nodes[0]
+        experiment = rig.experiment or None
+        for node in nodes:
+            stderr_files[node] = (wd / f"{node}.stderr").open("w+")
+            hw_file = hardware.source if hardware is not None and hardware.role(node) is Role.INTERFACE else None
+            procs[node] = subprocess.Popen(
+                node_command(node, busmap, config, wd, progress=node == leader, realtime=realtime,
+                             hardware_file=hw_file, experiment=experiment),
+                stdout=subprocess.PIPE, stderr=stderr_files[node], text=True,
+                stdin=subprocess.PIPE if realtime else None,
+                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+            )
+        reader: Any
+        if realtime:
+            from bridge.runtime.epoch import EpochGate
+
+            reader = EpochGate(procs, leader, progress)
+            reader.release()
+        else:
+            reader = threading.Thread(target=_follow_progress, args=(procs[leader], progress), daemon=True)
+            reader.start()
+        failed = _wait_all(procs)
+        reader.join(5)
+        if failed:
+            node, code = failed
+            stderr_files[node].seek(0)
+            tail = stderr_files[node].read()[-3000:]
+            raise RunError(f"node {node!r} exited with code {code} ({transport.value}):\n{tail}")
+        wall = time.perf_counter() - t0
+        logs: dict[str, Logs] = {}
+        stats: dict[str, dict[str, Any]] = {}
+        for node in nodes:
+            with np.load(wd / f"{node}.npz") as z:
+                logs[node] = {k: z[k] for k in z.files}
+            stats[node] = json.loads((wd / f"{node}.json").read_text())
+        sim = max(float(s["t_done_s"]) for s in stats.values())
+        if listener is not None:
+            listener.finish(sum(int(s["frames_sent"]) for s in stats.values()))
+        return RunOutput(transport, logs, stats, wall, sim,
+                         frames={n: int(s["frames_sent"]) for n, s in stats.items()})
+    finally:
+        if listener is not None:
+            listener.close()
+        for p in procs.values():
+            if p.poll() is None:
+                p.kill()
+                p.wait(5)
+        for f in stderr_files.values():
+            f.close()
+        if tmp is not None:
+            tmp.cleanup()
+
+
+def _follow_progress(proc: subprocess.Popen[str], progress: Callable[[float], None] | None) -> None:
+    assert proc.stdout is not None  # internal: started with stdout=PIPE
+    for line in proc.stdout:
+        if line.startswith("progress ") and progress is not None:
+            with contextlib.suppress(IndexError, ValueError):
+                progress(float(line.split()[1]))
+
+
+def _wait_all(procs: Mapping[str, subprocess.Popen[str]]) -> tuple[str, int] | None:
+    """Wait for every process; on the first failure stop the others and return it."""
+    while True:
+        running = False
+        for node, p in procs.items():
+            code = p.poll()
+            if code is None:
+                running = True
+            elif code != 0:
+                for other in procs.values():
+                    if other.poll() is None:
+                        other.terminate()
+                return node, code
+        if not running:
+            return None
+        time.sleep(0.05)  # polling child processes, not synchronising devices

@@ -1,0 +1,660 @@
+"""The node runtime: binds one device to its buses and advances it in virtual time.
+
+Virtual time (the default) is conservative and deterministic:
+
+* every stream frame carries its producer's sample index, so a consumer knows exactly
+  which instant each value belongs to;
+* a node advances its device to ``t`` only once it holds every input up to
+  ``t - latency`` of that link (and every event its producers might still send
+  before ``t - latency``); arrival order and host speed cannot change a result.
+
+Event frames (control, conditions, heartbeat, fault) carry their producer's time in µs.
+A frame of producer P stamped ``s`` *promises* that P will send no event stamped before
+``s`` on that bus (frames of one producer on one bus arrive in order), so events are
+applied at exactly ``stamp + latency``. Heartbeats keep promises moving when a producer
+has nothing else to say, and a final heartbeat in state STOPPED or FAULT ends its streams.
+
+The same runtime runs one node per process (``run()``, blocking on the bus it is
+starved on) or many nodes cooperatively in one process (:func:`run_cooperative`).
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+from collections import Counter
+from collections.abc import Callable, Mapping
+
+import can
+import numpy as np
+import numpy.typing as npt
+
+from bridge.runtime.streams import INF, InStream, OutStream, WireMessage
+from firmware_sim.base import Device, DeviceState, Inputs, Outputs
+from protocols.counters import unwrap
+from protocols.errors import FrameError
+from protocols.frames import (
+    Event,
+    EventCodec,
+    Fault,
+    Heartbeat,
+    NodeState,
+    StreamCodec,
+)
+from protocols.wires import EventFrame, EventKind, Harness, StreamWire
+
+log = logging.getLogger("hilbridge.node")
+TRAFFIC_WINDOW_NS = 10_000_000  # bus traffic is accounted in 10 ms windows of virtual time
+
+
+class NodeError(RuntimeError):
+    """A node cannot go on; the message says which wire or frame and why."""
+
+
+class InputTimeout(NodeError):
+    """A node waited too long for an input (its producer stopped sending)."""
+
+
+class NodeRuntime(Inputs, Outputs):
+    """Runs one :class:`~firmware_sim.base.Device` on python-can buses.
+
+    Parameters
+    ----------
+    device : the device to run
+    harness : the wiring (which wires it consumes and produces, on which buses)
+    buses : logical bus name -> python-can bus. Several logical buses may share one
+        physical bus object (IDs are unique across the harness).
+    input_timeout_s : wall-clock seconds without progress before :class:`InputTimeout`
+    heartbeat_hz : heartbeat rate in virtual time
+    clock : monotonic clock in seconds (injectable for tests)
+    on_frame : optional callback ``(bus_name, message, sent)`` for recorders/monitors
+    """
+
+    def __init__(
+        self,
+        device: Device,
+        harness: Harness,
+        buses: Mapping[str, can.BusABC],
+        *,
+        input_timeout_s: float = 10.0,
+        heartbeat_hz: float = 100.0,
+        clock: Callable[[], float] = time.monotonic,
+        on_frame: Callable[[str, can.Message, bool], None] | None = None,
+    ) -> None:
+        self.device = device
+        self.name = device.name
+        self.harness = harness
+        self.input_timeout_s = input_timeout_s
+        self.clock = clock
+        self.on_frame = on_frame
+        self.t_done_ns = 0
+        self.frames_sent = 0
+        self.sent_by_bus: Counter[int] = Counter()  # id(physical bus) -> frames sent on it
+        self.frames_received = 0
+        #: Frames this node sent: (bus, 10 ms window of virtual time, dlc, fd, extended) -> count.
+        self.traffic: Counter[tuple[str, int, int, bool, bool]] = Counter()
+        self.frame_errors: list[str] = []
+        self.notes: list[tuple[int, str]] = []
+        self.faults: list[tuple[str, Fault]] = []
+        self._hb_period_ns = round(1e9 / heartbeat_hz)
+        self._next_hb_ns = 0
+        self._hb_counter = 0
+        self._finished_sent = False
+        self._last_progress = clock()
+
+        needed = set(harness.buses_of(self.name))
+        missing = needed - set(buses)
+        if missing:
+            raise NodeError(f"node {self.name!r} needs buses {sorted(missing)} that were not given")
+        self.buses = {b: buses[b] for b in needed}
+        # One dispatch table per physical bus: a shared physical bus carries several logical ones.
+        self._physical: list[tuple[can.BusABC, dict[tuple[int, bool], tuple[str, StreamWire | EventFrame]]]] = []
+        for bus_name, bus in self.buses.items():
+            table = next((t for b, t in self._physical if b is bus), None)
+            if table is None:
+                table = {}
+                self._physical.append((bus, table))
+            for item in harness.on_bus(bus_name):
+                table[(item.can_id, item.extended if isinstance(item, StreamWire) else False)] = (bus_name, item)
+
+        # Buses that can write several frames in one go (the hub client): used per device step.
+        self._batching = [b for b, _ in self._physical if hasattr(b, "begin_batch") and hasattr(b, "end_batch")]
+        self.inputs = {
+            w.name: InStream(w, StreamCodec(w), np.zeros((4096, len(w.channels))))
+            for w in harness.inputs_of(self.name)
+        }
+        self.outputs = {
+            w.name: OutStream(w, StreamCodec(w), self.buses[w.bus]) for w in harness.outputs_of(self.name)
+        }
+        self._event_codecs = {e.name: EventCodec(e) for e in harness.events}
+        self._event_frames = {e.name: e for e in harness.events}
+        self._my_events = {e.name for e in harness.events if self.name in e.consumers}
+        # Producers whose events this node consumes: (producer, bus) -> latency of their events.
+        self._promisers: dict[tuple[str, str], int] = {}
+        for e in harness.events:
+            if self.name in e.consumers and e.kind in (EventKind.CONTROL, EventKind.CONDITIONS):
+                key = (e.producer, e.bus)
+                self._promisers[key] = max(self._promisers.get(key, 0), e.latency_ns)
+        self._promise_ns: dict[tuple[str, str], int] = {k: 0 for k in self._promisers}
+        self._promising_wires = {w.name for w in harness.wires if (w.producer, w.bus) in self._promisers}
+        # Stream wires whose frames promise one sample period more (events aligned to them).
+        self._aligned = {e.aligned_to for e in harness.events if e.aligned_to}
+        # Do others wait on events of ours that no stream frame of ours promises? Then send
+        # null messages (heartbeats carrying our time) whenever we are starved.
+        self._null_messages = any(
+            e.producer == self.name and e.consumers and e.aligned_to is None
+            and e.kind in (EventKind.CONTROL, EventKind.CONDITIONS)
+            for e in harness.events
+        )
+        self._last_promise_us = -1
+        self._ended: set[str] = set()
+        self._pending_events: list[tuple[int, int, str, Event]] = []  # (t_eff, seq, frame, event)
+        self._event_seq = 0
+        self._soon: queue.SimpleQueue[Callable[[], None]] = queue.SimpleQueue()
+
+    def call_soon(self, fn: Callable[[], None]) -> None:
+        """Run ``fn()`` in this node's loop at its next :meth:`poll`, between two advances.
+
+        Thread-safe: the way another thread (the PMAC host link) acts on the device. ``fn``
+        must not raise; a callable queued by a running one waits for the following poll.
+        """
+        self._soon.put(fn)
+
+    def _run_soon(self) -> None:
+        for _ in range(self._soon.qsize()):  # host-link commands (call_soon), between advances
+            self._soon.get_nowait()()
+
+    # -- Inputs ----------------------------------------------------------------------------
+    def sample(self, wire: str, t_ns: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        s = self.inputs[wire]
+        if s.raw:
+            s.materialize()
+        w = s.wire
+        # row of sample floor((t − latency)/T) in data, which holds the value before sample 0
+        # in row 0: floor((t − latency + T)/T), clamped at 0
+        row = (np.asarray(t_ns, dtype=np.int64) + (w.period_ns - w.latency_ns)) // w.period_ns
+        if row.size and int(row.max()) > s.n:
+            if s.end_ns is None:
+                t_max = int(np.max(t_ns))
+                raise NodeError(
+                    f"{self.name}: device read {wire!r} at t={t_max} ns, sample {int(row.max()) - 1}, "
+                    f"but only {s.n} samples are held (device read past t_end: a device bug)"
+                )
+            np.minimum(row, s.n, out=row)
+        np.maximum(row, 0, out=row)
+        return s.data.take(row, axis=0)
+
+    def at(self, wire: str, t_ns: int) -> npt.NDArray[np.float64]:
+        s = self.inputs[wire]
+        if s.raw:
+            s.materialize()
+        idx = (t_ns - s.wire.latency_ns) // s.wire.period_ns
+        if idx >= s.n:
+            if s.end_ns is None:
+                raise NodeError(f"{self.name}: device read {wire!r} at t={t_ns} ns, sample {idx}, "
+                                f"but only {s.n} samples are held (device read past t_end: a device bug)")
+            idx = s.n - 1
+        return s.data[max(idx, -1) + 1].copy()
+
+    # -- Outputs ---------------------------------------------------------------------------
+    def emit(self, wire: str, values: npt.ArrayLike) -> None:
+        o = self.outputs.get(wire)
+        if o is None:
+            raise NodeError(f"{self.name}: emits {wire!r}, which the harness does not give it as an output")
+        arr = np.asarray(values, dtype=np.float64)
+        if arr.ndim == 1:
+            arr = arr.reshape(1, -1)
+        if arr.shape[1] != len(o.wire.channels):
+            raise NodeError(f"{self.name}: {wire!r} has {len(o.wire.channels)} channels, got {arr.shape[1]}")
+        o.pending.append(arr)
+        o.pending_n += len(arr)
+        # Frames leave after advance() returns, so events sent during a tick always precede
+        # the stream frames of that tick (what makes a stream frame a promise).
+
+    def _flush(self, o: OutStream) -> None:
+        n_frame = o.wire.samples_per_frame
+        if o.pending_n < n_frame:
+            return
+        block = np.concatenate(o.pending) if len(o.pending) > 1 else o.pending[0]
+        full = (len(block) // n_frame) * n_frame
+        part = block[:full]
+        # StreamCodec.to_counts inlined for the in-range case (the same rint and limits)
+        raw = np.rint(part * o.counts_per_unit) if o.counts_per_unit != 1.0 else np.rint(part)
+        if raw.size and o.count_lo <= raw.min() and raw.max() <= o.count_hi:
+            counts, saturated = raw, False
+        else:
+            counts, saturated = o.codec.to_counts(part)
+        if saturated:
+            o.saturated += 1
+            if o.saturated == 1:
+                self.note(o.next_index * o.wire.period_ns, f"{o.wire.name}: output saturated at the converter rails")
+        wire = o.wire
+        payload = counts.astype(wire.dtype).tobytes()
+        n_frames = full // n_frame
+        size = len(payload) // n_frames
+        pad = o.pad
+        can_id, ext, fd, bus_name = wire.can_id, wire.extended, o.is_fd, wire.bus
+        send, on_frame, make = o.bus.send, self.on_frame, WireMessage.frame
+        first = o.next_index
+        for j in range(n_frames):
+            data = ((first + j * n_frame) & 0xFFFF).to_bytes(2, "little") + payload[j * size:(j + 1) * size] + pad
+            msg = make(can_id, ext, data, fd)
+            send(msg)
+            if on_frame is not None:
+                on_frame(bus_name, msg, True)
+        self.frames_sent += n_frames
+        self.sent_by_bus[id(o.bus)] += n_frames
+        self.traffic[(bus_name, self.t_done_ns // TRAFFIC_WINDOW_NS, o.dlc, fd, ext)] += n_frames
+        o.next_index += full
+        rest = block[full:]
+        o.pending = [rest] if len(rest) else []
+        o.pending_n = len(rest)
+
+    def send(self, frame: str, event: Event) -> None:
+        ef = self._event_frames.get(frame) or self.harness.event(frame)  # the latter raises for unknown names
+        if ef.producer != self.name:
+            raise NodeError(f"{self.name}: sends {frame!r}, which belongs to {ef.producer!r}")
+        data = self._event_codecs[frame].encode(event)
+        self._send(self.buses[ef.bus], ef.bus, WireMessage.frame(ef.can_id, False, data, False))
+
+    def note(self, t_ns: int, text: str) -> None:
+        self.notes.append((t_ns, text))
+        log.info("%s t=%.6f s: %s", self.name, t_ns / 1e9, text)
+
+    def _send(self, bus: can.BusABC, bus_name: str, msg: can.Message) -> None:
+        bus.send(msg)
+        self.frames_sent += 1
+        self.sent_by_bus[id(bus)] += 1
+        self.traffic[(bus_name, self.t_done_ns // TRAFFIC_WINDOW_NS, len(msg.data), msg.is_fd,
+                      msg.is_extended_id)] += 1
+        if self.on_frame is not None:
+            self.on_frame(bus_name, msg, True)
+
+    # -- receiving -------------------------------------------------------------------------
+    def _drain(self, bus: can.BusABC, table: dict, timeout: float = 0.0) -> int:  # type: ignore[type-arg]
+        got = 0
+        msg = bus.recv(timeout)
+        while msg is not None:
+            got += 1
+            self._handle(msg, table)
+            msg = bus.recv(0.0)
+        return got
+
+    def _handle(self, msg: can.Message, table: dict) -> None:  # type: ignore[type-arg]
+        self.frames_received += 1
+        if msg.is_error_frame or msg.is_remote_frame:
+            return
+        entry = table.get((msg.arbitration_id, msg.is_extended_id))
+        if entry is None:
+            self._frame_error(f"unknown ID 0x{msg.arbitration_id:X} (not in the harness): ignored")
+            return
+        bus_name, item = entry
+        if self.on_frame is not None:
+            self.on_frame(bus_name, msg, False)
+        if isinstance(item, StreamWire):
+            self._stream_frame(item, msg.data)
+            return
+        try:
+            self._on_event_frame(item, msg.data)
+        except FrameError as exc:
+            self._frame_error(str(exc))
+
+    def _stream_frame(self, wire: StreamWire, data: bytes | bytearray) -> None:
+        """One stream frame for this node; a malformed one is counted and named, not raised."""
+        try:
+            self._on_stream(wire, data)
+        except FrameError as exc:
+            self._frame_error(str(exc))
+
+    def _frame_error(self, text: str) -> None:
+        if len(self.frame_errors) < 1000:
+            self.frame_errors.append(text)
+        if len(self.frame_errors) <= 10:
+            log.warning("%s: %s", self.name, text)
+
+    def _on_stream(self, wire: StreamWire, data: bytes | bytearray) -> None:
+        s = self.inputs.get(wire.name)
+        if wire.name in self._promising_wires:
+            self._promise(wire.producer, wire.bus, None, wire, data)
+        if s is None:
+            return
+        if len(data) < s.need:
+            s.codec.decode(data)  # raises FrameError naming the wire and the lengths
+        # unwrap(low, s.n) inlined: this runs for every frame
+        delta = ((data[0] | (data[1] << 8)) - s.n) & 0xFFFF
+        index = s.n + (delta - 0x10000 if delta >= 0x8000 else delta)
+        if index == s.n and not s.future:  # the usual case: the next frame, in order
+            s.push_raw(data)
+        else:
+            s.store(index, np.frombuffer(data, s.dtype, s.count, 2).reshape(s.shape) * s.scale)
+
+    def _promise(self, producer: str, bus: str, t_ns: int | None, wire: StreamWire | None = None,
+                 data: bytes | bytearray | None = None) -> None:
+        key = (producer, bus)
+        if key not in self._promise_ns:
+            return
+        if t_ns is None:  # a stream frame promises up to its last sample's time
+            assert wire is not None and data is not None  # internal: called by _on_stream
+            low = int.from_bytes(bytes(data[:2]), "little")
+            approx = self._promise_ns[key] // wire.period_ns
+            last = unwrap(low, approx) + wire.samples_per_frame - 1
+            t_ns = (last + (1 if wire.name in self._aligned else 0)) * wire.period_ns
+        if t_ns > self._promise_ns[key]:
+            self._promise_ns[key] = t_ns
+
+    def _on_event_frame(self, ef: EventFrame, data: bytes | bytearray) -> None:
+        if ef.producer == self.name:
+            return
+        event = self._event_codecs[ef.name].decode(data)
+        stamp_ns = event.time_us * 1000
+        if ef.kind is EventKind.HEARTBEAT:
+            assert isinstance(event, Heartbeat)
+            self._promise(ef.producer, ef.bus, stamp_ns)
+            if event.state in (NodeState.STOPPED, NodeState.FAULT) and ef.producer not in self._ended:
+                self._producer_ended(ef.producer, stamp_ns, event.state)
+            return
+        if ef.kind is EventKind.FAULT:
+            assert isinstance(event, Fault)
+            self.faults.append((ef.producer, event))
+            self.note(stamp_ns, f"fault from {ef.producer}: code 0x{int(event.code):04X} detail {event.detail}")
+        if ef.name in self._my_events:
+            self._event_seq += 1
+            self._pending_events.append((stamp_ns + ef.latency_ns, self._event_seq, ef.name, event))
+            self._pending_events.sort()
+        self._promise(ef.producer, ef.bus, stamp_ns)
+
+    def _producer_ended(self, producer: str, t_ns: int, state: NodeState) -> None:
+        self._ended.add(producer)
+        for s in self.inputs.values():
+            if s.wire.producer == producer:
+                if s.future:
+                    # Frames after a gap arrived but the gap never filled: in virtual time that is a
+                    # lost frame, and holding the last value would be a silently wrong result.
+                    first_after = min(s.future)
+                    raise NodeError(
+                        f"{self.name}: {producer} ended, but wire {s.wire.name!r} lost samples {s.n} to "
+                        f"{first_after - 1} on the link (frames after them arrived): the run cannot be "
+                        "reproduced; check the bus for dropped frames (hilbridge monitor) and rerun"
+                    )
+                s.end_ns = t_ns
+        for key in self._promise_ns:
+            if key[0] == producer:
+                self._promise_ns[key] = max(self._promise_ns[key], t_ns)
+        self.note(t_ns, f"{producer} ended ({state.name})")
+
+    # -- advancing -------------------------------------------------------------------------
+    def horizon_ns(self) -> tuple[int, str]:
+        """How far the device may advance now, and what limits it."""
+        h, why, _ = self._horizon()
+        return h, why
+
+    def _horizon(self) -> tuple[int, str, str | None]:
+        h, limit, promiser = self._limit()
+        if promiser is not None:
+            return h, f"events from {promiser[0]} on bus {promiser[1]!r}", promiser[1]
+        if limit is not None:
+            w = limit.wire
+            return h, f"wire {w.name!r} from {w.producer} (holding {limit.n} samples)", w.bus
+        return h, "nothing", None
+
+    def _limit(self) -> tuple[int, InStream | None, tuple[str, str] | None]:
+        """(horizon, the input that sets it or None, the event promiser that sets it or None)."""
+        h, limit, promiser = INF, None, None
+        for s in self.inputs.values():
+            hs = s.horizon_ns()
+            if hs < h:
+                h, limit = hs, s
+        for key, lat in self._promisers.items():
+            hp = self._promise_ns[key] + lat
+            if hp < h:
+                h, promiser = hp, key
+        return h, limit, promiser
+
+    def _all_inputs_ended(self) -> bool:
+        producers = {s.wire.producer for s in self.inputs.values()} | {k[0] for k in self._promisers}
+        return bool(producers) and producers <= self._ended
+
+    def advance_available(self) -> bool:
+        """Advance the device as far as its inputs allow; True if it moved."""
+        if self.device.finished:
+            return False
+        h = self._limit()[0]
+        if h <= self.t_done_ns:
+            if self._all_inputs_ended() and not self._pending_events:
+                self.note(self.t_done_ns, "all inputs ended: stopping")
+                self.device.state = DeviceState.DONE
+                self._finish()
+                return True
+            return False
+        moved = False
+        while self._pending_events and self._pending_events[0][0] < h and not self.device.finished:
+            t_eff, _, _frame, event = self._pending_events.pop(0)
+            if t_eff > self.t_done_ns:
+                self._advance_to(t_eff)
+            self.device.on_event(t_eff, event, self)
+            moved = True
+        if not self.device.finished and h < INF:
+            self._advance_to(h)
+            moved = True
+        if self.device.finished:
+            self._finish()
+        return moved
+
+    def _advance_to(self, t_ns: int) -> None:
+        self.device.advance(t_ns, self, self)
+        self.t_done_ns = t_ns
+        batching = self._batching
+        for b in batching:
+            b.begin_batch()
+        try:
+            for o in self.outputs.values():
+                if o.pending_n >= o.samples_per_frame:  # else _flush has nothing to send
+                    self._flush(o)
+        finally:
+            for b in batching:
+                b.end_batch()
+        if not self.device.finished:
+            for o in self.outputs.values():
+                need = -(-t_ns // o.period_ns)  # samples with k*T < t_ns
+                if o.next_index + o.pending_n < need:
+                    raise NodeError(
+                        f"{self.name}: after advancing to {t_ns} ns, wire {o.wire.name!r} holds "
+                        f"{o.next_index + o.pending_n} samples, needs {need} "
+                        "(a device must emit every sample with t < t_end)"
+                    )
+        while self._next_hb_ns <= self.t_done_ns:
+            self._heartbeat(NodeState.RUNNING, self._next_hb_ns)
+            self._next_hb_ns += self._hb_period_ns
+
+    def _heartbeat(self, state: NodeState, t_ns: int) -> None:
+        name = f"heartbeat_{self.name}"
+        if name not in self._event_codecs:
+            return
+        self._hb_counter += 1
+        self._last_promise_us = max(self._last_promise_us, t_ns // 1000)
+        self.send(name, Heartbeat(state, 0, self._hb_counter, t_ns // 1000))
+
+    def _null_message(self) -> bool:
+        """When starved, tell others how far we got (Chandy-Misra null message)."""
+        if not self._null_messages or self.t_done_ns // 1000 <= self._last_promise_us:
+            return False
+        self._heartbeat(NodeState.RUNNING, self.t_done_ns)
+        return True
+
+    def _finish(self) -> None:
+        if self._finished_sent:
+            return
+        self._finished_sent = True
+        for o in self.outputs.values():
+            if o.pending_n:
+                self._pad_and_flush(o)
+        state = NodeState.FAULT if self.device.state is DeviceState.FAULT else NodeState.STOPPED
+        self._heartbeat(state, self.t_done_ns)
+
+    def _pad_and_flush(self, o: OutStream) -> None:
+        """Complete the last partial frame by holding the last value (the DAC keeps its output)."""
+        n = o.wire.samples_per_frame - o.pending_n % o.wire.samples_per_frame
+        if n < o.wire.samples_per_frame:
+            last = o.pending[-1][-1:]
+            o.pending.append(np.repeat(last, n, axis=0))
+            o.pending_n += n
+        self._flush(o)
+
+    # -- loops -----------------------------------------------------------------------------
+    def deliver(self, bus: can.BusABC, msg: can.Message) -> None:
+        """Hand over a frame read from ``bus`` by someone else (the shared in-process scheduler)."""
+        self._handle(msg, self.table_of(bus))
+
+    def ignored_ids(self, bus: can.BusABC) -> frozenset[int]:
+        """Stream IDs on ``bus`` this node neither reads nor takes promises from.
+
+        Handing such a frame over would only count it; a scheduler that fans frames out
+        itself may skip them (:func:`run_shared_bus`).
+        """
+        return frozenset(
+            cid for (cid, _ext), (_bus, item) in self.table_of(bus).items()
+            if isinstance(item, StreamWire) and item.name not in self.inputs and item.name not in self._promising_wires
+        )
+
+    def stream_wires(self, bus: can.BusABC) -> dict[int, StreamWire]:
+        """Standard-ID stream wires on ``bus`` by frame ID (the fan-out's fast path)."""
+        return {cid: item for (cid, ext), (_bus, item) in self.table_of(bus).items()
+                if not ext and isinstance(item, StreamWire)}
+
+    def table_of(self, bus: can.BusABC) -> dict:  # type: ignore[type-arg]
+        """The dispatch table (frame ID -> wire) of one of this node's physical buses."""
+        for b, table in self._physical:
+            if b is bus:
+                return table
+        raise NodeError(f"{self.name}: bus {bus!r} is not one of this node's buses")
+
+    def poll(self, drain: bool = True) -> bool:
+        """Drain every bus without blocking and advance; True if anything happened."""
+        self._run_soon()
+        got = 0
+        if drain:
+            for bus, table in self._physical:
+                got += self._drain(bus, table)
+        moved = self.advance_available()
+        if not got and not moved:
+            moved = self._null_message()
+        if got or moved:
+            self._last_progress = self.clock()
+        return bool(got or moved)
+
+    @property
+    def finished(self) -> bool:
+        return self.device.finished and self._finished_sent
+
+    def waiting_for(self) -> str:
+        _, why = self.horizon_ns()
+        return why
+
+    def check_timeout(self) -> None:
+        if self.clock() - self._last_progress > self.input_timeout_s:
+            _, why = self.horizon_ns()
+            raise InputTimeout(
+                f"node {self.name!r} waited {self.input_timeout_s:g} s at t = {self.t_done_ns / 1e9:.6f} s "
+                f"for {why}: is its producer running and on the same bus?"
+            )
+
+    def _physical_of(self, bus_name: str | None) -> tuple[can.BusABC, dict]:  # type: ignore[type-arg]
+        if bus_name is not None:
+            bus = self.buses[bus_name]
+            for b, table in self._physical:
+                if b is bus:
+                    return b, table
+        return self._physical[0]
+
+    def peers(self) -> dict[str, set[str]]:
+        """Bus name -> the other nodes that send something on it."""
+        out: dict[str, set[str]] = {}
+        for name in self.buses:
+            out[name] = {x.producer for x in self.harness.on_bus(name) if x.producer != self.name}
+        return out
+
+    def boot_barrier(self, timeout_s: float = 30.0, announce_every_s: float = 0.02) -> None:
+        """Wait until every peer has been heard on every shared bus, announcing ourselves.
+
+        Frames sent before a peer has joined its bus would be lost to it; a peer that has
+        sent a frame is on the bus. Frames received meanwhile are kept (a peer that passed
+        its barrier first may already be sending data).
+        """
+        wanted = {(p, b) for b, ps in self.peers().items() for p in ps}
+        producer_of = {(x.bus, x.can_id): x.producer for x in self.harness.items()}
+        announce = [e for e in self.harness.events
+                    if e.producer == self.name and e.kind is EventKind.HEARTBEAT and e.bus in self.buses]
+        heard: set[tuple[str, str]] = set()
+        bus_names = {id(b): [n for n, x in self.buses.items() if x is b] for b, _ in self._physical}
+        start = self.clock()
+        next_announce = start
+        while not wanted <= heard:
+            now = self.clock()
+            if now - start > timeout_s:
+                missing = ", ".join(f"{p} on {b}" for p, b in sorted(wanted - heard))
+                raise InputTimeout(f"node {self.name!r}: no peer frames within {timeout_s:g} s from {missing}: "
+                                   "are those nodes started and on the same buses?")
+            if now >= next_announce:
+                for e in announce:
+                    self.send(e.name, Heartbeat(NodeState.BOOT, 0, 0, 0))
+                next_announce = now + announce_every_s
+            self._run_soon()  # a host link answers while the peers boot
+            for bus, table in self._physical:
+                msg = bus.recv(0.005)
+                while msg is not None:
+                    for name in bus_names[id(bus)]:
+                        src = producer_of.get((name, msg.arbitration_id))
+                        if src is not None:
+                            heard.add((src, name))
+                    self._handle(msg, table)
+                    msg = bus.recv(0.0)
+        # One more announcement so peers still in their barrier hear us on every bus.
+        for e in announce:
+            self.send(e.name, Heartbeat(NodeState.READY, 0, 0, 0))
+
+    def run(self, progress: Callable[[int], None] | None = None, *, barrier: bool = True) -> None:
+        """Run this node alone until its device finishes (one node per process)."""
+        for bus, _ in self._physical:  # the buses are ours alone: let them drop what we never read
+            if hasattr(bus, "ignore_ids"):
+                bus.ignore_ids(self.ignored_ids(bus))
+        if barrier:
+            # peers may still be importing (slow in VMs): give them the input timeout
+            self.boot_barrier(timeout_s=max(30.0, self.input_timeout_s))
+        self.device.state = DeviceState.RUNNING
+        self._last_progress = self.clock()
+        while not self.finished:
+            if self.poll():
+                if progress is not None:
+                    progress(self.t_done_ns)
+                continue
+            # Starved: block on the bus that carries what we wait for.
+            _, _, bus_name = self._horizon()
+            bus, table = self._physical_of(bus_name)
+            if self._drain(bus, table, timeout=0.005):
+                self._last_progress = self.clock()
+            self.check_timeout()
+
+    def frames_by_bus(self) -> dict[str, int]:
+        out: Counter[str] = Counter()
+        for k, v in self.traffic.items():
+            out[k[0]] += v
+        return dict(out)
+
+    def stats(self) -> dict[str, object]:
+        return {
+            "node": self.name,
+            "t_done_s": self.t_done_ns / 1e9,
+            "frames_sent": self.frames_sent,
+            "frames_received": self.frames_received,
+            "frame_errors": len(self.frame_errors),
+            "inputs": {
+                k: {"samples": s.n, "frames": s.frames, "duplicates": s.duplicates, "reordered": s.reordered,
+                    "gaps_open": len(s.future)}
+                for k, s in self.inputs.items()
+            },
+            "saturated_frames": {k: o.saturated for k, o in self.outputs.items()},
+            "frames_by_bus": self.frames_by_bus(),
+            "traffic": [[*k, v] for k, v in sorted(self.traffic.items())],
+            "notes": [(t / 1e9, text) for t, text in self.notes],
+        }

@@ -1,0 +1,691 @@
+"""Real time: the node runtime paced by the wall clock, consuming whatever has arrived.
+
+Virtual time (:mod:`bridge.runtime.node`) waits for every input; real hardware cannot. In real
+time a node runs *cycles* on deadlines of ``CLOCK_MONOTONIC``::
+
+    deadline_k = epoch + k · cycle            (ns; the epoch is shared by every node process)
+    at deadline_k the device advances to t_k = k · cycle + 1 ns of simulated time
+
+so simulated time equals wall time since the epoch in every process on one host, and
+sample index ↔ wall time agree across processes (a stream sample ``i`` of a wire with
+period ``T`` was taken at ``epoch + i·T``). A node sleeps until ``spin`` ns before the
+deadline, spins on the clock, then reads every frame that has arrived (each carries its
+receive stamp, so nothing needs waking for it).
+
+Inputs have **latest-value semantics**, as a real D/A-to-A/D wire: the device reads sample
+``(t − latency) // T`` as in virtual time when it has arrived, and the last received value
+when it has not (the index is clipped; nothing waits). A gap in the sample counter is held
+over with the last value. Events (control, conditions) apply at ``stamp + latency`` if that
+is still ahead, else at once (counted as late).
+
+**Block processing.** The cycle is the shortest frame period of the node's outputs, at least
+1 ms (:data:`MIN_CYCLE_NS`; ``cycle_ns`` overrides it): the PMAC runs one loop tick per
+cycle (1/752 Hz = 1.33 ms); the DAQ one daq_out frame, 1 ms, i.e. the 10 samples of the
+last millisecond in one block; the machine 1 ms too: its 10 force ticks (one force frame)
+and 2–3 encoder samples (frames) per cycle. A block adds up to one cycle of latency to its
+first sample (the frame leaves when its last sample is computed): for a packed wire that is
+the ``(samples_per_frame − 1)/rate`` the harness already models; for the encoder it is up to
+1 ms more than on copper (600 µs on average).
+
+Measured per node (:meth:`RealtimeRuntime.realtime_stats`, in the summary JSON under
+``realtime``): loop period (wake_k − wake_{k−1}) and jitter (wake − deadline) p50/p99/max,
+work per cycle, the loop's CPU use, overruns (cycle work finished after the next deadline), and per input
+wire the link latency ``arrival − (epoch + i·T)`` of each frame's first sample ``i``
+(arrival = the interface's receive stamp: for hub clients the hub's receive time),
+samples lost / frames duplicated / out of order (a :class:`protocols.counters.SampleCounter`
+per wire), stale reads (instants served by a held value), error frames and bus-off per bus,
+heartbeat silences, link outages.
+
+**Faults.** A peer whose periodic heartbeat is silent for more than ``heartbeat_misses``
+periods of wall time (default 4 × 10 ms = 40 ms, while our own link to it is up) is lost:
+the node notes it, sends its own ``fault_<node>`` frame (``HEARTBEAT_LOST``, detail = the
+lost node's number, fatal), gives the same fault to its device (the PMAC kills its axes
+and latches FAULT), runs one more cycle so the outputs of the fault state go out (the
+PMAC's killed axes: 0 V) and stops once every producer it depends on has ended or is lost.
+A hub that goes away is reconnected by :class:`ReconnectingBus`; the outage is logged and
+frames that could not be sent are counted; heartbeat checks restart ``link_grace_ns`` after
+the link is back.
+"""
+
+from __future__ import annotations
+
+import gc
+import logging
+import select
+import time
+from array import array
+from collections import Counter
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+import numpy.typing as npt
+
+from bridge.runtime.node import NodeError, NodeRuntime
+from bridge.runtime.os_rt import set_timer_slack, warm_up
+from bridge.runtime.streams import INF, append_samples
+from bridge.transports.reconnect import ReconnectingBus
+from firmware_sim.base import Device, DeviceState
+from protocols.counters import SampleCounter
+from protocols.frames import Fault, FaultCode, NodeState, StreamCodec, event_stamp_us
+from protocols.wires import EventKind, Harness, Node, StreamWire
+
+log = logging.getLogger("hilbridge.realtime")
+
+#: Shortest default cycle (ns): per-cycle overhead (waking, draining, numpy calls) is ~100 µs.
+MIN_CYCLE_NS = 1_000_000
+#: Sleep until this long before a deadline, then spin (ns): a sleep with 1 µs timer
+#: slack wakes within ~50 µs on an idle core of this VM.
+DEFAULT_SPIN_NS = 50_000
+#: A peer is lost after this many heartbeat periods of silence.
+HEARTBEAT_MISSES = 4
+#: After our link comes back, peers get this long to be heard again (ns).
+LINK_GRACE_NS = 250_000_000
+#: Severity of the fault frames the runtime sends (the PMAC's SEVERITY_FATAL).
+SEVERITY_FATAL = 2
+
+#: Linux error-frame classes (``can_id`` bits of ``include/uapi/linux/can/error.h``).
+ERROR_CLASSES = {
+    0x001: "tx-timeout", 0x002: "lost-arbitration", 0x004: "controller", 0x008: "protocol",
+    0x010: "transceiver", 0x020: "no-ack", 0x040: "bus-off", 0x080: "bus-error", 0x100: "restarted",
+}
+#: ``data[1]`` bits of a controller-problem error frame.
+CONTROLLER_STATES = {
+    0x01: "rx-overflow", 0x02: "tx-overflow", 0x04: "rx-warning", 0x08: "tx-warning",
+    0x10: "rx-passive", 0x20: "tx-passive", 0x40: "active-again",
+}
+CAN_ERR_BUSOFF = 0x040
+
+
+def node_number(name: str) -> int:
+    """CANopen-style node number of a node name (0 if it has none)."""
+    try:
+        return int(Node[name.upper()].value)
+    except KeyError:
+        return 0
+
+
+def percentiles_us(values: npt.ArrayLike) -> dict[str, float | None]:
+    """p50, p99 and max of ``values`` (ns) in µs; None for an empty series."""
+    a = np.asarray(values, dtype=np.float64)
+    if a.size == 0:
+        return {"p50": None, "p99": None, "max": None}
+    p50, p99 = np.percentile(a, [50, 99])
+    return {"p50": round(float(p50) / 1e3, 1), "p99": round(float(p99) / 1e3, 1),
+            "max": round(float(a.max()) / 1e3, 1)}
+
+
+def _series(a: array[int]) -> npt.NDArray[np.int64]:
+    return np.frombuffer(a, dtype=np.int64) if len(a) else np.zeros(0, dtype=np.int64)
+
+
+class _LatestStream:
+    """One input wire in real time: the samples received, the last value held over gaps.
+
+    Same attributes as the virtual-time store where :class:`NodeRuntime` reads them
+    (``wire``, ``n``, ``data``, ``frames``, ``duplicates``, ``reordered``, ``future``,
+    ``end_ns``), plus the sample counter and the arrival latencies.
+    """
+
+    def __init__(self, wire: StreamWire) -> None:
+        self.wire = wire
+        self.codec = StreamCodec(wire)
+        self.data = np.zeros((4096, len(wire.channels)))
+        self.n = 0
+        self.frames = 0
+        self.future: dict[int, npt.NDArray[np.float64]] = {}  # always empty: gaps are held over
+        self.end_ns: int | None = None
+        self.counter = SampleCounter()
+        self.latency_ns: array[int] = array("q")
+        self.stale_reads = 0
+        self.late_frames = 0  # arrived after a later frame: their samples were already held over
+        self.held_samples = 0  # samples never received, held at the last value
+        self.need = wire.payload_bytes
+        self.dtype = np.dtype(wire.dtype)
+        self.count = wire.samples_per_frame * len(wire.channels)
+        self.shape = (wire.samples_per_frame, len(wire.channels))
+        self.scale = float(self.codec.to_wire_values(np.ones(1))[0])
+
+    @property
+    def duplicates(self) -> int:
+        return self.counter.duplicated
+
+    @property
+    def reordered(self) -> int:
+        return self.counter.reordered
+
+    def horizon_ns(self) -> int:
+        return INF  # nothing waits in real time
+
+    def store(self, index: int, values: npt.NDArray[np.float64]) -> None:
+        self.frames += 1
+        if index < self.n:
+            self.late_frames += 1
+            return
+        if index > self.n:
+            gap = index - self.n
+            self._append(np.repeat(self.data[self.n][None, :], gap, axis=0))  # hold the last value
+            self.held_samples += gap
+        self._append(values)
+
+    def _append(self, values: npt.NDArray[np.float64]) -> None:
+        append_samples(self, values)
+
+    def read(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
+        """Values of samples ``idx``: zero before the first, the latest one for those not received."""
+        n = self.n
+        if idx.size and int(idx.max()) >= n:
+            self.stale_reads += int(np.count_nonzero(idx >= n))
+            idx = np.minimum(idx, n - 1)
+        return self.data[np.maximum(idx, -1) + 1]
+
+
+@dataclass
+class _Watch:
+    """Heartbeat watch of one peer."""
+
+    bus: str
+    period_ns: int
+    last_ns: int | None = None
+    max_silence_ns: int = 0
+    lost_after_ns: int | None = None
+
+
+class RealtimeRuntime(NodeRuntime):
+    """:class:`~bridge.runtime.node.NodeRuntime` paced by the wall clock (module docstring).
+
+    Parameters
+    ----------
+    device, harness, buses : as :class:`~bridge.runtime.node.NodeRuntime`
+    epoch_ns : ``CLOCK_MONOTONIC`` ns of simulated t = 0, shared by all nodes (None: 100 ms
+        after :meth:`run` starts)
+    cycle_ns : cycle period (None: the shortest frame period of the node's outputs)
+    spin_ns : spin this long before each deadline instead of sleeping
+    heartbeat_misses : heartbeat periods of silence after which a peer is lost
+    link_grace_ns : time after our own link comes back before peers can be declared lost
+    max_duration_s : stop after this much simulated time (None: when the device finishes)
+    wake_on_frames : wait in ``select`` and read frames as they arrive (default: sleep, read
+        once per cycle; arrival times come from the frames' receive stamps either way)
+    clock_ns : monotonic clock in ns (injectable for tests)
+    **kwargs : passed to :class:`~bridge.runtime.node.NodeRuntime` (``heartbeat_hz``, ``on_frame``, …)
+    """
+
+    def __init__(
+        self,
+        device: Device,
+        harness: Harness,
+        buses: Mapping[str, can.BusABC],
+        *,
+        epoch_ns: int | None = None,
+        cycle_ns: int | None = None,
+        spin_ns: int = DEFAULT_SPIN_NS,
+        heartbeat_misses: int = HEARTBEAT_MISSES,
+        link_grace_ns: int = LINK_GRACE_NS,
+        max_duration_s: float | None = None,
+        wake_on_frames: bool = False,
+        clock_ns: Callable[[], int] = time.monotonic_ns,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(device, harness, buses, **kwargs)
+        if cycle_ns is not None and cycle_ns <= 0:
+            raise NodeError(f"{self.name}: cycle must be > 0 ns, got {cycle_ns}")
+        if heartbeat_misses < 1:
+            raise NodeError(f"{self.name}: heartbeat_misses must be >= 1, got {heartbeat_misses}")
+        if spin_ns < 0:
+            raise NodeError(f"{self.name}: spin must be >= 0 ns, got {spin_ns}")
+        self._latest = {w.name: _LatestStream(w) for w in harness.inputs_of(self.name)}
+        self.inputs = self._latest  # type: ignore[assignment]  # same attributes where the base reads them
+        self.epoch_ns = epoch_ns
+        self.cycle_ns = cycle_ns or self.default_cycle_ns()
+        self.spin_ns = spin_ns
+        self.wake_on_frames = wake_on_frames
+        self.heartbeat_misses = heartbeat_misses
+        self.link_grace_ns = link_grace_ns
+        self.max_duration_ns = None if max_duration_s is None else round(max_duration_s * 1e9)
+        self._clock_ns = clock_ns
+        self._arrival_ns = 0
+        # loop measurements (ns)
+        self._jitter: array[int] = array("q")
+        self._period: array[int] = array("q")
+        self._work: array[int] = array("q")
+        self.overruns = 0
+        self.skipped_deadlines = 0
+        self.late_start_ns = 0
+        self.late_events = 0
+        self.cycles = 0
+        # links
+        self._bus_label = {id(t): "+".join(sorted({bn for bn, _ in t.values()}) or ["?"]) for _, t in self._physical}
+        self.error_frames: dict[str, Counter[str]] = {}
+        self.bus_off: Counter[str] = Counter()
+        self._link_up_since: dict[str, int] = {}
+        self._outages_seen: dict[int, int] = {}
+        self.outages: list[dict[str, Any]] = []
+        self._watch: dict[str, _Watch] = {
+            e.producer: _Watch(e.bus, round(1e9 / e.rate_hz))
+            for e in harness.events
+            if e.kind is EventKind.HEARTBEAT and self.name in e.consumers and e.rate_hz > 0 and e.bus in self.buses
+        }
+        self.lost_peers: dict[str, float] = {}
+        self.faults_sent: list[dict[str, Any]] = []
+        self.stop_reason = ""
+        self._fault_cycle_done = False
+        self.loop_cpu_s = 0.0
+        self.loop_wall_s = 0.0
+        self._cycle_batching = [b for b, _ in self._physical if isinstance(b, ReconnectingBus)
+                                or (hasattr(b, "begin_batch") and hasattr(b, "end_batch"))]
+
+    def default_cycle_ns(self) -> int:
+        """Shortest frame period of the outputs (of the inputs for a pure consumer), at least
+        :data:`MIN_CYCLE_NS`: faster outputs leave in bursts, a few frames per cycle."""
+        wires = [o.wire for o in self.outputs.values()] or [s.wire for s in self._latest.values()]
+        if not wires:
+            return MIN_CYCLE_NS
+        return max(MIN_CYCLE_NS, min(w.period_ns * w.samples_per_frame for w in wires))
+
+    # -- inputs: latest value -------------------------------------------------------------
+    def sample(self, wire: str, t_ns: npt.ArrayLike) -> npt.NDArray[np.float64]:
+        s = self._latest[wire]
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        return s.read((t - s.wire.latency_ns) // s.wire.period_ns)
+
+    def at(self, wire: str, t_ns: int) -> npt.NDArray[np.float64]:
+        s = self._latest[wire]
+        idx = (t_ns - s.wire.latency_ns) // s.wire.period_ns
+        if idx >= s.n:
+            s.stale_reads += 1
+            idx = s.n - 1
+        return s.data[max(idx, -1) + 1].copy()
+
+    def _on_stream(self, wire: StreamWire, data: bytes | bytearray) -> None:
+        s = self._latest.get(wire.name)
+        if s is None:
+            return
+        if len(data) < s.need:
+            s.codec.decode(data)  # raises FrameError naming the wire and the lengths
+        index = s.counter.accept(data[0] | (data[1] << 8), wire.samples_per_frame)
+        if self.epoch_ns is not None:
+            s.latency_ns.append(self._arrival_ns - self.epoch_ns - index * wire.period_ns)
+        values = np.frombuffer(data, s.dtype, s.count, 2).reshape(s.shape) * s.scale
+        s.store(index, values)
+
+    def _on_event_frame(self, ef: Any, data: bytes | bytearray) -> None:
+        if ef.kind is EventKind.HEARTBEAT and ef.producer in self._watch and ef.bus == self._watch[ef.producer].bus:
+            w = self._watch[ef.producer]
+            if w.last_ns is not None:
+                w.max_silence_ns = max(w.max_silence_ns, self._arrival_ns - w.last_ns)
+            w.last_ns = self._arrival_ns
+        super()._on_event_frame(ef, data)
+
+    def _handle(self, msg: can.Message, table: dict) -> None:  # type: ignore[type-arg]
+        if msg.is_error_frame:
+            self.frames_received += 1
+            self._error_frame(self._bus_label.get(id(table), "?"), msg)
+            return
+        super()._handle(msg, table)
+
+    def _error_frame(self, bus: str, msg: can.Message) -> None:
+        cls = msg.arbitration_id & 0x1FFFFFFF
+        names = [n for bit, n in ERROR_CLASSES.items() if cls & bit] or [f"class 0x{cls:X}"]
+        if cls & 0x004 and len(msg.data) > 1:
+            names += [n for bit, n in CONTROLLER_STATES.items() if msg.data[1] & bit]
+        counts = self.error_frames.setdefault(bus, Counter())
+        first = [n for n in names if counts[n] == 0]
+        counts.update(names)
+        if cls & CAN_ERR_BUSOFF:
+            self.bus_off[bus] += 1
+            self.note(self.t_done_ns, f"bus {bus}: BUS-OFF reported by the interface (error frame "
+                                      f"0x{cls:X}): the controller stopped sending; check wiring, termination, "
+                                      "bitrate")
+        elif first:
+            self.note(self.t_done_ns, f"bus {bus}: error frame ({', '.join(names)}) from the interface")
+
+    # -- receiving ------------------------------------------------------------------------
+    def _receive(self, bus: can.BusABC, table: dict, timeout: float) -> int:  # type: ignore[type-arg]
+        """Read everything ``bus`` holds; a frame's arrival is its receive stamp if that is wall-clock time.
+
+        The hub stamps each frame with the time it received it (the instant it was on the
+        bus), SocketCAN with the kernel's receive time, python-can ``virtual`` with the send
+        time: all ``time.time()`` seconds, converted here to ``CLOCK_MONOTONIC`` ns. A stamp
+        more than 5 s from now (an adapter's own clock) is not used: the arrival is then the
+        time this node read the frame (at most one cycle late).
+        """
+        got = 0
+        now_ns = self._clock_ns()
+        wall_minus_mono = time.time() - now_ns / 1e9
+        try:
+            msg = bus.recv(timeout)
+            while msg is not None:
+                stamp = msg.timestamp - wall_minus_mono  # monotonic seconds
+                mono = round(stamp * 1e9)
+                self._arrival_ns = mono if abs(mono - now_ns) < 5_000_000_000 else self._clock_ns()
+                got += 1
+                self._handle(msg, table)
+                msg = bus.recv(0.0)
+        except can.CanError as exc:
+            raise NodeError(f"{self.name}: bus {self._bus_label.get(id(table), '?')} failed: {exc}") from exc
+        return got
+
+    def _drain_all(self) -> int:
+        return sum(self._receive(bus, table, 0.0) for bus, table in self._physical)
+
+    def _wait_until(self, deadline_ns: int) -> None:
+        """Sleep until ``spin_ns`` before ``deadline_ns``, then spin on the clock.
+
+        Frames wait in the buses meanwhile and are read once per cycle (their arrival time
+        is the interface's receive stamp, see :meth:`_receive`): waking for every frame
+        costs a wake-up per frame (~4,500/s on the sensor bus). With ``wake_on_frames`` the
+        node waits in ``select`` on its buses instead and reads frames as they come.
+        """
+        clock = self._clock_ns
+        if self.wake_on_frames:
+            self._drain_all()
+            while True:
+                left = deadline_ns - clock()
+                if left <= self.spin_ns:
+                    break
+                self._block((left - self.spin_ns) / 1e9)
+        else:
+            left = deadline_ns - clock()
+            if left > self.spin_ns:
+                time.sleep((left - self.spin_ns) / 1e9)
+        while clock() < deadline_ns:
+            pass
+
+    def _fds(self) -> list[int] | None:
+        """The buses' file descriptors, or None if one has none (python-can virtual, a link down)."""
+        fds: list[int] = []
+        for bus, _ in self._physical:
+            try:
+                fd = int(bus.fileno())
+            except (NotImplementedError, AttributeError, OSError, ValueError):
+                return None
+            if fd < 0:
+                return None
+            fds.append(fd)
+        return fds
+
+    def _block(self, timeout_s: float) -> None:
+        """Wait up to ``timeout_s`` for frames and read them (``select`` on the buses when possible)."""
+        fds = self._fds()
+        if fds is not None:
+            try:
+                readable, _, _ = select.select(fds, [], [], timeout_s)
+            except (OSError, ValueError, InterruptedError):
+                return
+            for i, (bus, table) in enumerate(self._physical):
+                if fds[i] in readable:
+                    self._receive(bus, table, 0.0)
+            return
+        share = timeout_s / len(self._physical)
+        for bus, table in self._physical:
+            if self._receive(bus, table, share):
+                return
+
+    # -- links and heartbeats -------------------------------------------------------------
+    def _check_links(self, now_ns: int) -> None:
+        for bus, table in self._physical:
+            outages = getattr(bus, "outages", None)
+            if outages is None:
+                continue
+            label = self._bus_label.get(id(table), "?")
+            seen = self._outages_seen.get(id(bus), 0)
+            for o in outages[seen:]:
+                self.note(self.t_done_ns, f"bus {label}: link down ({o.reason})")
+            if len(outages) > seen:
+                self._outages_seen[id(bus)] = len(outages)
+            for o in outages:
+                if o.up_ns is not None and not o.reported:
+                    o.reported = True
+                    gap_ms = (o.up_ns - o.down_ns) / 1e6
+                    self.note(self.t_done_ns, f"bus {label}: link back after {gap_ms:.1f} ms, "
+                                              f"{o.sends_dropped} frames could not be sent")
+                    self.outages.append({"bus": label, "down_s": (o.down_ns - (self.epoch_ns or 0)) / 1e9,
+                                         "gap_ms": round(gap_ms, 1), "sends_dropped": o.sends_dropped,
+                                         "reason": o.reason})
+            up = getattr(bus, "up_since_ns", None)
+            for name in label.split("+"):
+                if up is None:
+                    self._link_up_since[name] = 0
+                elif up < 0:
+                    self._link_up_since[name] = -1  # down now
+                else:
+                    self._link_up_since[name] = up
+
+    def _check_heartbeats(self, now_ns: int) -> None:
+        for peer, w in self._watch.items():
+            if w.last_ns is None or peer in self._ended or peer in self.lost_peers:
+                continue
+            up = self._link_up_since.get(w.bus, 0)
+            if up < 0:
+                continue  # our own link is down: we cannot hear anyone
+            since = max(w.last_ns, up + self.link_grace_ns if up else w.last_ns)
+            silence = now_ns - since
+            if silence > self.heartbeat_misses * w.period_ns:
+                w.lost_after_ns = now_ns - w.last_ns
+                self._peer_lost(peer, w)
+
+    def _peer_lost(self, peer: str, w: _Watch) -> None:
+        t = self.t_done_ns
+        silent_ms = (w.lost_after_ns or 0) / 1e6
+        self.lost_peers[peer] = silent_ms
+        self.note(t, f"heartbeat of {peer} lost: silent for {silent_ms:.1f} ms "
+                     f"(> {self.heartbeat_misses} x {w.period_ns / 1e6:g} ms): FAULT")
+        fault = Fault(FaultCode.HEARTBEAT_LOST, node_number(peer), SEVERITY_FATAL, event_stamp_us(t))
+        frame = f"fault_{self.name}"
+        if frame in self._event_codecs:
+            self.send(frame, fault)
+            self.faults_sent.append({"frame": frame, "code": "HEARTBEAT_LOST", "peer": peer, "t_s": t / 1e9,
+                                     "silent_ms": round(silent_ms, 1)})
+        self.device.on_event(t, fault, self)
+        self._producer_ended(peer, t, NodeState.FAULT)
+
+    # -- the loop -------------------------------------------------------------------------
+    def _begin_batch(self) -> None:
+        """All frames of a cycle leave in one write per bus (hub clients): one wake-up, not one per frame."""
+        for b in self._cycle_batching:
+            b.begin_batch()
+
+    def _end_batch(self) -> None:
+        for b in self._cycle_batching:
+            try:
+                b.end_batch()
+            except can.CanError as exc:
+                raise NodeError(f"{self.name}: sending on {b.channel_info} failed: {exc}") from exc
+
+    def _step(self, t_target: int) -> None:
+        """Apply the events that are due and advance the device to ``t_target``."""
+        self._run_soon()
+        pending = self._pending_events
+        while pending and pending[0][0] < t_target and not self.device.finished:
+            t_eff, _, _frame, event = pending.pop(0)
+            if t_eff > self.t_done_ns:
+                self._advance_to(t_eff)
+            elif t_eff < self.t_done_ns:
+                self.late_events += 1
+            self.device.on_event(t_eff, event, self)
+        if not self.device.finished:
+            self._advance_to(t_target)
+        elif self.device.state is DeviceState.FAULT and not self._fault_cycle_done:
+            self._fault_cycle_done = True  # one more cycle: the outputs of the fault state go out
+            self._advance_to(max(t_target, self.t_done_ns + 1))
+
+    def _should_stop(self) -> bool:
+        if self.device.finished:
+            self.stop_reason = f"device {self.device.state.value}"
+            return True
+        if self._all_inputs_ended() and not self._pending_events:
+            self.note(self.t_done_ns, "all inputs ended or lost: stopping")
+            self.device.state = DeviceState.DONE
+            self.stop_reason = "inputs ended"
+            return True
+        if self.max_duration_ns is not None and self.t_done_ns >= self.max_duration_ns:
+            self.note(self.t_done_ns, f"{self.max_duration_ns / 1e9:g} s reached: stopping")
+            self.device.state = DeviceState.DONE
+            self.stop_reason = "duration"
+            return True
+        return False
+
+    def run(self, progress: Callable[[int], None] | None = None, *, barrier: bool = False) -> None:
+        """Run the device in real time until it finishes, its inputs end, or the duration is up."""
+        if barrier:
+            self.boot_barrier()
+        set_timer_slack()
+        clock = self._clock_ns
+        if self.epoch_ns is None:
+            warm_up(self.device)
+            self.epoch_ns = clock() + 100_000_000
+        epoch, cycle = self.epoch_ns, self.cycle_ns
+        gc.collect()
+        gc.freeze()  # keep the collector's full passes off the start-up objects
+        self._wait_until(epoch)
+        cpu0, wall0 = time.process_time(), clock()
+        self.late_start_ns = max(0, clock() - epoch)
+        if self.late_start_ns > cycle:
+            self.note(0, f"started {self.late_start_ns / 1e6:.1f} ms after the epoch: catching up")
+        self.device.state = DeviceState.RUNNING
+        k = 0
+        prev_wake: int | None = None
+        try:
+            while True:
+                deadline = epoch + k * cycle
+                self._wait_until(deadline)
+                wake = clock()
+                self._jitter.append(wake - deadline)
+                if prev_wake is not None:
+                    self._period.append(wake - prev_wake)
+                prev_wake = wake
+                k_now = max(k, (wake - epoch) // cycle)
+                self.skipped_deadlines += k_now - k
+                self._drain_all()
+                self._check_links(wake)
+                self._begin_batch()
+                try:
+                    self._check_heartbeats(wake)
+                    self._step(k_now * cycle + 1)
+                finally:
+                    self._end_batch()
+                done = clock()
+                self._work.append(done - wake)
+                if done > epoch + (k_now + 1) * cycle:
+                    self.overruns += 1
+                self.cycles += 1
+                if progress is not None:
+                    progress(self.t_done_ns)
+                if self._should_stop():
+                    break
+                k = k_now + 1
+        finally:
+            gc.unfreeze()
+            self.loop_cpu_s = time.process_time() - cpu0
+            self.loop_wall_s = (clock() - wall0) / 1e9
+        self._finish()
+
+    # -- results --------------------------------------------------------------------------
+    def realtime_stats(self) -> dict[str, Any]:
+        """Loop timing, link latency and loss, errors and faults (units in the keys)."""
+        links: dict[str, Any] = {}
+        for name, s in self._latest.items():
+            c = s.counter
+            spf = s.wire.samples_per_frame
+            links[name] = {
+                "from": s.wire.producer,
+                "frames": s.frames,
+                "latency_us": percentiles_us(_series(s.latency_ns)),
+                "model_latency_us": round(s.wire.latency_ns / 1e3, 1),
+                "lost_samples": c.lost,
+                "lost_frames": c.lost // spf,
+                "duplicated_frames": c.duplicated,
+                "out_of_order_frames": c.reordered,
+                "held_samples": s.held_samples,
+                "stale_reads": s.stale_reads,
+            }
+        return {
+            "cycle_us": round(self.cycle_ns / 1e3, 3),
+            "cycles": self.cycles,
+            "late_start_ms": round(self.late_start_ns / 1e6, 3),
+            "period_us": percentiles_us(_series(self._period)),
+            "jitter_us": percentiles_us(_series(self._jitter)),
+            "work_us": percentiles_us(_series(self._work)),
+            "overruns": self.overruns,
+            "skipped_deadlines": self.skipped_deadlines,
+            "cpu_percent": round(100 * self.loop_cpu_s / self.loop_wall_s, 1) if self.loop_wall_s else None,
+            "late_events": self.late_events,
+            "links": links,
+            "error_frames": {b: dict(c) for b, c in self.error_frames.items()},
+            "bus_off": dict(self.bus_off),
+            "heartbeats": {
+                p: {"max_silence_ms": round(w.max_silence_ns / 1e6, 2), "lost": p in self.lost_peers,
+                    "lost_after_ms": None if w.lost_after_ns is None else round(w.lost_after_ns / 1e6, 2)}
+                for p, w in self._watch.items()
+            },
+            "faults_sent": list(self.faults_sent),
+            "outages": list(self.outages),
+            "stop_reason": self.stop_reason,
+        }
+
+    def stats(self) -> dict[str, object]:
+        out = super().stats()
+        out["mode"] = "realtime"
+        out["realtime"] = self.realtime_stats()
+        return out
+
+
+def format_realtime(name: str, rt: Mapping[str, Any]) -> str:
+    """A few lines for a terminal: one node's :meth:`RealtimeRuntime.realtime_stats`."""
+    def f(d: Mapping[str, Any]) -> str:
+        return "/".join("-" if d[k] is None else f"{d[k]:g}" for k in ("p50", "p99", "max"))
+
+    lines = [f"{name}: cycle {rt['cycle_us']:g} us x {rt['cycles']}, period {f(rt['period_us'])} us, "
+             f"jitter {f(rt['jitter_us'])} us, work {f(rt['work_us'])} us (p50/p99/max), "
+             f"{rt['overruns']} overruns, {rt['skipped_deadlines']} deadlines skipped, "
+             f"CPU {rt.get('cpu_percent')} % of a core"]
+    for wire, ln in rt["links"].items():
+        lines.append(f"  {wire} from {ln['from']}: latency {f(ln['latency_us'])} us (model {ln['model_latency_us']:g}), "
+                     f"{ln['frames']} frames, lost {ln['lost_frames']}, duplicated {ln['duplicated_frames']}, "
+                     f"out of order {ln['out_of_order_frames']}, stale reads {ln['stale_reads']}")
+    for bus, counts in rt["error_frames"].items():
+        lines.append(f"  bus {bus}: error frames {dict(counts)}")
+    for p, h in rt["heartbeats"].items():
+        if h["lost"]:
+            lines.append(f"  heartbeat of {p} LOST after {h['lost_after_ms']} ms of silence")
+    for o in rt["outages"]:
+        lines.append(f"  bus {o['bus']}: link down {o['gap_ms']} ms ({o['sends_dropped']} frames not sent)")
+    return "\n".join(lines)
+
+
+def realtime_summary(stats: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
+    """The ``realtime`` entry of a run's summary: each node's real-time statistics."""
+    return {n: s["realtime"] for n, s in stats.items() if isinstance(s.get("realtime"), Mapping)}
+
+
+@dataclass(frozen=True)
+class RealtimeOptions:
+    """Real-time settings the orchestrator passes to every node (``hilbridge node`` options).
+
+    ``cycle_us`` and ``faults`` are per node name; None/empty keeps the node's default.
+    """
+
+    heartbeat_misses: int | None = None
+    spin_us: float | None = None
+    cycle_us: Mapping[str, float] = field(default_factory=dict)
+    faults: Mapping[str, str] = field(default_factory=dict)
+    max_duration_s: float | None = None
+    rt_priority: Mapping[str, int] = field(default_factory=dict)
+
+    def node_args(self, node: str) -> list[str]:
+        args: list[str] = []
+        if self.heartbeat_misses is not None:
+            args += ["--heartbeat-misses", str(self.heartbeat_misses)]
+        if self.spin_us is not None:
+            args += ["--spin-us", repr(float(self.spin_us))]
+        if node in self.cycle_us:
+            args += ["--cycle-us", repr(float(self.cycle_us[node]))]
+        if self.faults.get(node):
+            args += ["--faults", self.faults[node]]
+        if self.max_duration_s is not None:
+            args += ["--max-duration", repr(float(self.max_duration_s))]
+        if node in self.rt_priority:
+            args += ["--rt-priority", str(int(self.rt_priority[node]))]
+        return args
