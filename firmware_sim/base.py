@@ -28,6 +28,7 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 
+from protocols.errors import HilbridgeError
 from protocols.frames import Event
 from protocols.wires import Harness
 
@@ -92,7 +93,7 @@ class Param:
         return f"range {lo} .. {hi} {self.unit}".rstrip()
 
 
-class ParamError(ValueError):
+class ParamError(HilbridgeError, ValueError):
     """An unknown key or an out-of-range value."""
 
 
@@ -115,17 +116,17 @@ class Params(Mapping[str, ParamValue]):
     def __getitem__(self, key: str) -> ParamValue:
         return self._values[key]
 
-    def __iter__(self):  # type: ignore[no-untyped-def]
+    def __iter__(self):
         return iter(self._values)
 
     def __len__(self) -> int:
         return len(self._values)
 
     def f(self, key: str) -> float:
-        return float(self._values[key])  # type: ignore[arg-type]
+        return float(self._values[key])
 
     def i(self, key: str) -> int:
-        return int(self._values[key])  # type: ignore[arg-type]
+        return int(self._values[key])
 
     def s(self, key: str) -> str:
         return str(self._values[key])

@@ -149,13 +149,13 @@ class CascadeGains:
     def from_params(cls, p: Mapping[str, ParamValue]) -> CascadeGains:
         tuning = Tuning(str(p["pmac.tuning"]))
         if tuning is Tuning.CUSTOM:
-            kpp, kip, kdp, kpv, kdv = (float(p[f"pmac.{k}"]) for k in ("k_pp", "k_ip", "k_dp", "k_pv", "k_dv"))  # type: ignore[arg-type]
-            kiv = float(p["pmac.k_iv"])  # type: ignore[arg-type]
+            kpp, kip, kdp, kpv, kdv = (float(p[f"pmac.{k}"]) for k in ("k_pp", "k_ip", "k_dp", "k_pv", "k_dv"))
+            kiv = float(p["pmac.k_iv"])
         else:
             kpp, kip, kdp, kpv, kdv = PAPER_TUNINGS[tuning]
             kiv = 0.0
         if kiv == 0.0 and kpv > 0:
-            tiv = float(p["pmac.t_iv_s"]) or t_iv_s(kpv, float(p["pmac.t_iv_numerator"]))  # type: ignore[arg-type]
+            tiv = float(p["pmac.t_iv_s"]) or t_iv_s(kpv, float(p["pmac.t_iv_numerator"]))
             kiv = kpv / tiv
         return cls(kpp, kip, kdp, kpv, kiv, kdv)
 
@@ -507,7 +507,7 @@ def feed_drive_harness_from_params(p: Mapping[str, ParamValue]) -> Harness:
     from protocols.feed_drive_wires import feed_drive_harness
 
     def f(key: str, default: float) -> float:
-        return float(p.get(key, default))  # type: ignore[arg-type]
+        return float(p.get(key, default))
 
     return feed_drive_harness(
         servo_hz=f("pmac.servo_hz", 4000.0), status_hz=f("feed_drive.status_hz", 1000.0),
@@ -523,7 +523,7 @@ def feed_drive_harness_from_params(p: Mapping[str, ParamValue]) -> Harness:
 def program_path(p: Mapping[str, ParamValue]) -> PathProgram | None:
     """The reference path of ``pmac.program`` (None for the velocity-step and hold programs)."""
     def f(key: str) -> float:
-        return float(param_value(p, key))  # type: ignore[arg-type]
+        return float(param_value(p, key))
 
     kind = Program(str(param_value(p, "pmac.program")))
     feed, acc, t0 = f("pmac.feed_mm_per_min"), f("pmac.accel_m_per_s2"), f("pmac.move_start_s")
@@ -540,9 +540,9 @@ def program_path(p: Mapping[str, ParamValue]) -> PathProgram | None:
 def run_duration_s(p: Mapping[str, ParamValue]) -> float:
     """Simulated length of a feed-drive run: program end + ``pmac.settle_s``, capped by ``pmac.stop_after_s``."""
     path = program_path(p)
-    end = path.duration_s if path is not None else float(param_value(p, "pmac.move_start_s")) + 0.2  # type: ignore[arg-type]
-    d = end + float(param_value(p, "pmac.settle_s"))  # type: ignore[arg-type]
-    stop = float(param_value(p, "pmac.stop_after_s"))  # type: ignore[arg-type]
+    end = path.duration_s if path is not None else float(param_value(p, "pmac.move_start_s")) + 0.2
+    d = end + float(param_value(p, "pmac.settle_s"))
+    stop = float(param_value(p, "pmac.stop_after_s"))
     return min(d, stop) if stop > 0 else d
 
 

@@ -796,7 +796,7 @@ def _pick_lfilter() -> Callable[[ArrayF, ArrayF, ArrayF, ArrayF], tuple[ArrayF, 
     results against the public function, with the public one as the fallback.
     """
     try:
-        from scipy.signal._sigtools import _linear_filter  # type: ignore[attr-defined]
+        from scipy.signal._sigtools import _linear_filter
 
         b, a = np.array([0.1, 0.2, 0.05]), np.array([1.0, -0.9, 0.2])
         x = np.random.default_rng(0).standard_normal((7, 2))

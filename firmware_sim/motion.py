@@ -48,6 +48,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
+from protocols.errors import HilbridgeError
 from protocols.frames import Mode
 
 __all__ = [
@@ -103,7 +104,7 @@ TOUCH_OFF_STEP_DWELL_S = 0.05
 TOUCH_OFF_MAX_TRAVEL_UM = 200.0
 
 
-class ProgramError(ValueError):
+class ProgramError(HilbridgeError, ValueError):
     """A motion program that is malformed: the message names the step and the field."""
 
 
@@ -411,7 +412,7 @@ def _step_from_dict(d: Mapping[str, Any]) -> Step:
     if "mode" in kw:
         kw["mode"] = mode_from_text(kw["mode"])
     try:
-        return cls(**kw)  # type: ignore[no-any-return]
+        return cls(**kw)
     except TypeError as exc:
         raise ProgramError(f"{kind}: {exc}") from None
     except ProgramError as exc:

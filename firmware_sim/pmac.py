@@ -93,7 +93,7 @@ from firmware_sim.motion import (
     mode_to_text,
 )
 from protocols.converter import Converter16
-from protocols.errors import HarnessError
+from protocols.errors import HarnessError, HilbridgeError
 from protocols.frames import (
     Command,
     Conditions,
@@ -126,7 +126,7 @@ class Axis(enum.IntEnum):
         return int(self) + 1
 
 
-class PmacError(ValueError):
+class PmacError(HilbridgeError, ValueError):
     """A host-link request the PMAC refuses (the message says why and what to do)."""
 
 
@@ -721,7 +721,7 @@ class Pmac(Device):
     def _set_axis_value(self, axis: Axis, attr: str, value: float) -> None:
         key = f"pmac.{axis.name.lower()}.{attr}"
         try:
-            v = float(self.params.decls[key].validate(value))  # type: ignore[arg-type]
+            v = float(self.params.decls[key].validate(value))
         except ParamError as exc:
             raise PmacError(str(exc)) from None
         if attr in self._ferr_um:

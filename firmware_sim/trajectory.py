@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from protocols.errors import HilbridgeError
+
 ArrayF = npt.NDArray[np.float64]
 
 __all__ = [
@@ -49,7 +51,7 @@ __all__ = [
 ]
 
 
-class TrajectoryError(ValueError):
+class TrajectoryError(HilbridgeError, ValueError):
     """A profile or path that cannot be generated; the message names the value and why."""
 
 
@@ -167,7 +169,7 @@ def _vec3(name: str, v: Sequence[float]) -> tuple[float, float, float]:
     arr = tuple(float(x) for x in v)
     if len(arr) != 3 or not all(math.isfinite(x) for x in arr):
         raise TrajectoryError(f"{name} must be three finite numbers (x, y, z in mm), got {v!r}")
-    return arr  # type: ignore[return-value]
+    return arr
 
 
 @dataclass(frozen=True)

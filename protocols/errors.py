@@ -1,7 +1,17 @@
 """Errors raised by the wire contract. Each message says what was wrong and where."""
 
 
-class ProtocolError(ValueError):
+class HilbridgeError(Exception):
+    """Root of every error hilbridge raises on purpose (protocols, firmware_sim, bridge).
+
+    The command line prints these as one line, ``hilbridge: error: …`` (``--debug`` shows the
+    traceback); anything else that escapes is a bug. Subclasses also derive from the builtin
+    they refine (ValueError for bad input, RuntimeError for a failed run), so callers that
+    catch those keep working.
+    """
+
+
+class ProtocolError(HilbridgeError, ValueError):
     """Base class for wire-contract errors."""
 
 

@@ -37,6 +37,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from decimal import Decimal
 
+from protocols.errors import HilbridgeError
+
 __all__ = [
     "ACK",
     "BELL",
@@ -111,7 +113,7 @@ class ErrorCode(enum.IntEnum):
         return f"ERR{int(self):03d}"
 
 
-class CommandError(ValueError):
+class CommandError(HilbridgeError, ValueError):
     """A command the controller refuses: ``code`` goes on the wire, the message says why."""
 
     def __init__(self, code: ErrorCode, message: str) -> None:

@@ -10,6 +10,8 @@ from __future__ import annotations
 import binascii
 import re
 
+from protocols.errors import ProtocolError
+
 #: socketcand's registered port.
 DEFAULT_PORT = 29536
 #: Longest command accepted (a 64-byte ``fdsend`` with space-separated bytes is ~230).
@@ -25,7 +27,7 @@ FD_FLAG_FDF = 0x04
 FD_FLAGS_ALLOWED = FD_FLAG_BRS | FD_FLAG_ESI | FD_FLAG_FDF
 
 
-class BadCommand(Exception):
+class BadCommand(ProtocolError):
     """A malformed command; the message goes back to the client in ``< error … >``."""
 
 

@@ -77,7 +77,7 @@ def feed_drive_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]],
     * ``profile_sha256``: sha256 of :func:`profile_hash_input` (``bridge.analysis.hashing.sha256_of_arrays``).
     """
     a = str(param_value(params, "pmac.move_axis"))
-    target = float(param_value(params, "pmac.move_mm"))  # type: ignore[arg-type]
+    target = float(param_value(params, "pmac.move_mm"))
     ic, idr = _aligned(logs_controller, logs_drive)
     if ic.size < 3:
         raise ValueError("feed_drive_summary: the controller and drive logs share fewer than 3 instants")
@@ -128,8 +128,8 @@ def velocity_step_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]]
     ``oscillation_mm_per_min``: the RMS of that chatter after the rise.
     """
     a = str(param_value(params, "pmac.move_axis"))
-    step = float(param_value(params, "pmac.velocity_step_mm_per_min"))  # type: ignore[arg-type]
-    t0 = float(param_value(params, "pmac.move_start_s"))  # type: ignore[arg-type]
+    step = float(param_value(params, "pmac.velocity_step_mm_per_min"))
+    t0 = float(param_value(params, "pmac.move_start_s"))
     t = logs_drive["t_s"]
     raw = logs_drive[f"{a}_vel_mm_per_min"]
     chatter = _highpass(raw, float(np.median(np.diff(t))), OSCILLATION_HIGHPASS_HZ)

@@ -27,6 +27,7 @@ import numpy.typing as npt
 
 from bridge.analysis.hashing import logs_hash, sha256_of_arrays
 from bridge.runtime.node import TRAFFIC_WINDOW_NS
+from protocols.errors import HilbridgeError
 
 Arr = npt.NDArray[np.float64]
 
@@ -46,7 +47,7 @@ class RunData:
     predicted_deflection_um: tuple[Arr, Arr] | None = None
 
 
-class NoGroove(ValueError):
+class NoGroove(HilbridgeError, ValueError):
     """The run never cut a groove (a program without one, or it stopped before its groove step)."""
 
 

@@ -9,7 +9,7 @@ from bridge.cli.common import config_arg, fail, harness_or_fail
 from protocols.errors import ProtocolError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     b = sub.add_parser("budget", help="bus-load table: frames/s, bits/s and load of every bus and wire")
     config_arg(b)
     b.add_argument("--markdown", action="store_true", help="as a Markdown table")

@@ -10,7 +10,7 @@ from bridge.cli.common import fail
 from bridge.experiments.reports import ReportError, compare_runs
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser("compare", help="overlay the profiles and errors of several runs")
     c.add_argument("runs", nargs="+", metavar="RUN",
                    help="a .mcap recording, a `hilbridge report`/`run --report` directory or a summary JSON")

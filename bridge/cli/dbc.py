@@ -10,7 +10,7 @@ from bridge.cli.common import config_arg, fail, harness_or_fail
 from protocols.errors import ProtocolError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("dbc", help="write the DBC file of the harness (cantools, SavvyCAN, Wireshark …)")
     config_arg(d)
     d.add_argument("-o", "--output", type=Path, help="write here (default: standard output)")

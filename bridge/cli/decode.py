@@ -23,7 +23,7 @@ from protocols.errors import FrameError
 from protocols.wires import Harness
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     c = sub.add_parser("decode", help="decode a recording (MCAP, BLF, ASC, candump) to engineering units")
     config_arg(c)
     c.add_argument("file", type=Path, help="recording: .mcap, .blf, .asc, .log / candump -L text, .csv, .trc")

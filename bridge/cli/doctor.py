@@ -9,7 +9,7 @@ from bridge.cli.common import fail
 from firmware_sim.base import ParamError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     d = sub.add_parser("doctor", help="check that a rig's interfaces open, bitrates match and its buses fit")
     d.add_argument("--config", type=Path, help="rig TOML file (parameters and an optional [hardware] table)")
     d.add_argument("--experiment", default="linear-groove", help="experiment whose rig is checked")

@@ -18,7 +18,7 @@ from bridge.transports.hub import (
 from protocols.socketcand import DEFAULT_PORT
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     hub = subparsers.add_parser(
         "hub",
         help="run the kernel-free CAN hub (socketcand raw-mode protocol, vcan semantics)",

@@ -10,7 +10,7 @@ import can.cli
 from bridge.cli.common import config_arg, fail, harness_or_fail
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     m = sub.add_parser("monitor", help="live view of a bus: every frame's latest values, rates, load, errors")
     config_arg(m)
     can.cli.add_bus_arguments(m)

@@ -16,7 +16,7 @@ from bridge.transports.busmap import map_from_args
 from firmware_sim.base import ParamError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("node", help="run one device alone on a bus (its own process, or against real hardware)")
     p.add_argument("device", help="node name: pmac, daq, machine (or feed_drive for the feed-drive rig)")
     can.cli.add_bus_arguments(p)

@@ -9,7 +9,7 @@ from bridge.rig.config import make_rig
 from bridge.rig.specs import THESIS_RIG
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     q = sub.add_parser("params", help="list every rig parameter with its unit, range and default")
     q.add_argument("--experiment", default="linear-groove", choices=sorted(EXPERIMENTS))
     q.add_argument("--markdown", action="store_true", help="as a Markdown table")

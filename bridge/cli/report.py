@@ -10,7 +10,7 @@ from bridge.cli.common import fail
 from bridge.experiments.reports import ReportError, report_recording
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("report", help="a run's plots, summary and cross-correlation table from its recording")
     p.add_argument("recording", type=Path, metavar="FILE.mcap", help="a recording of `hilbridge run --record`")
     p.add_argument("-o", "--out", type=Path, metavar="DIR",

@@ -13,7 +13,7 @@ from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     r = sub.add_parser("run", help="run an experiment with every device as its own node")
     r.add_argument("experiment", choices=sorted(EXPERIMENTS))
     r.add_argument("--compensation", choices=[c.value for c in Compensation], default=None,

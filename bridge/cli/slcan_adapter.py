@@ -14,7 +14,7 @@ import can.cli
 from bridge.cli.common import LOG_LEVELS, port_number, setup_logging
 
 
-def register(subparsers: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(subparsers: argparse._SubParsersAction) -> None:
     slcan = subparsers.add_parser(
         "slcan-adapter",
         help="emulate an SLCAN (Lawicel/CANable) adapter on a pty, bridged to a python-can bus",

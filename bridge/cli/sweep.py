@@ -12,7 +12,7 @@ from firmware_sim.base import ParamError
 # --------------------------------------------------------------------------- CLI
 
 
-def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def register(sub: argparse._SubParsersAction) -> None:
     from bridge.experiments.registry import EXPERIMENTS, Compensation
 
     p = sub.add_parser("sweep", help="run every combination of a parameter grid (process pool or Dask cluster)",

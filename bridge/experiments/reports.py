@@ -26,6 +26,8 @@ from typing import Any
 
 import numpy as np
 
+from protocols.errors import HilbridgeError
+
 PROFILE_COLUMNS = ("x_mm", "desired_depth_um", "measured_depth_um", "error_um", "encoder_depth_um",
                    "measured_deflection_um")
 #: Summary entries ``hilbridge compare`` tabulates, in order.
@@ -35,7 +37,7 @@ COMPARE_KEYS = ("experiment", "compensation", "seed", "transport", "max_abs_erro
                 "profile_sha256")
 
 
-class ReportError(ValueError):
+class ReportError(HilbridgeError, ValueError):
     """A report or comparison cannot be made (names the file and what is missing)."""
 
 

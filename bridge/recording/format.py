@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING, Any
 
+from protocols.errors import HilbridgeError
+
 if TYPE_CHECKING:
     pass
 
@@ -47,5 +49,5 @@ LOGS_PREFIX = "logs/"
 LOGS_SUFFIX = ".npz.zst"
 
 
-class RecordingError(ValueError):
+class RecordingError(HilbridgeError, ValueError):
     """A recording that cannot be used for what was asked (names the file and what is missing)."""

@@ -65,6 +65,7 @@ from mcap.writer import CompressionType, Writer
 
 from bridge import __version__
 from protocols.decode import DecodedFrame, FrameKind
+from protocols.errors import HilbridgeError
 from protocols.wires import Harness
 
 try:  # zstd-compressed chunks fail with zstandard's own error type
@@ -109,7 +110,7 @@ _COMPRESSION = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none"
 _DUMPS = json.JSONEncoder(separators=(",", ":")).encode
 
 
-class McapFormatError(ValueError):
+class McapFormatError(HilbridgeError, ValueError):
     """A file that is not a readable MCAP recording (names the file and the problem)."""
 
 

@@ -49,7 +49,7 @@ def load_class(path: str) -> type[Device]:
 
 def _get(p: Mapping[str, ParamValue], key: str, default: float) -> float:
     v = p.get(key, default)
-    return float(v)  # type: ignore[arg-type]
+    return float(v)
 
 
 def build_thesis_harness(p: Mapping[str, ParamValue]) -> Harness:

@@ -42,6 +42,7 @@ from typing import TYPE_CHECKING
 from firmware_sim.base import Outputs
 from firmware_sim.pmac import Pmac
 from firmware_sim.pmac_terminal import PmacTerminal, Session
+from protocols.errors import HilbridgeError
 from protocols.pmac_ascii import BadLine, ControlChar, ErrorCode, Line, LineAssembler, format_reply
 
 if TYPE_CHECKING:
@@ -54,7 +55,7 @@ Submit = Callable[[Callable[[], None]], None]
 _POLL_S = 0.05  # how often a waiting reader thread looks at the stop flag
 
 
-class HostLinkError(RuntimeError):
+class HostLinkError(HilbridgeError, RuntimeError):
     """The host link cannot open a port (the message says which and why)."""
 
 

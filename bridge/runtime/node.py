@@ -33,7 +33,7 @@ import numpy.typing as npt
 from bridge.runtime.streams import INF, InStream, OutStream, WireMessage
 from firmware_sim.base import Device, DeviceState, Inputs, Outputs
 from protocols.counters import unwrap
-from protocols.errors import FrameError
+from protocols.errors import FrameError, HilbridgeError
 from protocols.frames import (
     Event,
     EventCodec,
@@ -48,7 +48,7 @@ log = logging.getLogger("hilbridge.node")
 TRAFFIC_WINDOW_NS = 10_000_000  # bus traffic is accounted in 10 ms windows of virtual time
 
 
-class NodeError(RuntimeError):
+class NodeError(HilbridgeError, RuntimeError):
     """A node cannot go on; the message says which wire or frame and why."""
 
 
@@ -272,7 +272,7 @@ class NodeRuntime(Inputs, Outputs):
             self.on_frame(bus_name, msg, True)
 
     # -- receiving -------------------------------------------------------------------------
-    def _drain(self, bus: can.BusABC, table: dict, timeout: float = 0.0) -> int:  # type: ignore[type-arg]
+    def _drain(self, bus: can.BusABC, table: dict, timeout: float = 0.0) -> int:
         got = 0
         msg = bus.recv(timeout)
         while msg is not None:
@@ -281,7 +281,7 @@ class NodeRuntime(Inputs, Outputs):
             msg = bus.recv(0.0)
         return got
 
-    def _handle(self, msg: can.Message, table: dict) -> None:  # type: ignore[type-arg]
+    def _handle(self, msg: can.Message, table: dict) -> None:
         self.frames_received += 1
         if msg.is_error_frame or msg.is_remote_frame:
             return
@@ -522,7 +522,7 @@ class NodeRuntime(Inputs, Outputs):
         return {cid: item for (cid, ext), (_bus, item) in self.table_of(bus).items()
                 if not ext and isinstance(item, StreamWire)}
 
-    def table_of(self, bus: can.BusABC) -> dict:  # type: ignore[type-arg]
+    def table_of(self, bus: can.BusABC) -> dict:
         """The dispatch table (frame ID -> wire) of one of this node's physical buses."""
         for b, table in self._physical:
             if b is bus:
@@ -559,7 +559,7 @@ class NodeRuntime(Inputs, Outputs):
                 f"for {why}: is its producer running and on the same bus?"
             )
 
-    def _physical_of(self, bus_name: str | None) -> tuple[can.BusABC, dict]:  # type: ignore[type-arg]
+    def _physical_of(self, bus_name: str | None) -> tuple[can.BusABC, dict]:
         if bus_name is not None:
             bus = self.buses[bus_name]
             for b, table in self._physical:

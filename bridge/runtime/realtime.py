@@ -318,7 +318,7 @@ class RealtimeRuntime(NodeRuntime):
             w.last_ns = self._arrival_ns
         super()._on_event_frame(ef, data)
 
-    def _handle(self, msg: can.Message, table: dict) -> None:  # type: ignore[type-arg]
+    def _handle(self, msg: can.Message, table: dict) -> None:
         if msg.is_error_frame:
             self.frames_received += 1
             self._error_frame(self._bus_label.get(id(table), "?"), msg)
@@ -342,7 +342,7 @@ class RealtimeRuntime(NodeRuntime):
             self.note(self.t_done_ns, f"bus {bus}: error frame ({', '.join(names)}) from the interface")
 
     # -- receiving ------------------------------------------------------------------------
-    def _receive(self, bus: can.BusABC, table: dict, timeout: float) -> int:  # type: ignore[type-arg]
+    def _receive(self, bus: can.BusABC, table: dict, timeout: float) -> int:
         """Read everything ``bus`` holds; a frame's arrival is its receive stamp if that is wall-clock time.
 
         The hub stamps each frame with the time it received it (the instant it was on the

@@ -9,11 +9,12 @@ import numpy as np
 import numpy.typing as npt
 
 from bridge.transports.busmap import Transport
+from protocols.errors import HilbridgeError
 
 Logs = dict[str, npt.NDArray[np.float64]]
 
 
-class RunError(RuntimeError):
+class RunError(HilbridgeError, RuntimeError):
     """A run failed; the message names the node and what it said."""
 
 

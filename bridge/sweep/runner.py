@@ -42,6 +42,7 @@ from types import TracebackType
 from typing import Any, Protocol
 
 from firmware_sim.base import ParamError, Params, ParamValue
+from protocols.errors import HilbridgeError
 
 #: Parameters a grid or ``--set`` may not name, and the option to use instead.
 RESERVED_KEYS: Mapping[str, str] = {
@@ -64,7 +65,7 @@ INSTALL_HINT = "pip install hilbridge[sweep]"
 Row = dict[str, Any]
 
 
-class SweepError(ValueError):
+class SweepError(HilbridgeError, ValueError):
     """A sweep that cannot start: bad grid, unknown key, out-of-range value, missing engine."""
 
 

@@ -31,7 +31,7 @@ def vcan_reason(channel: str = "vcan0") -> str | None:
     if not hasattr(socket, "AF_CAN"):
         return "this Python has no AF_CAN"
     try:
-        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)  # type: ignore[attr-defined]
+        s = socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW)
     except OSError as exc:
         return f"the kernel has no CAN support ({exc})"
     try:

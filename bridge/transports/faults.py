@@ -41,13 +41,15 @@ from typing import Any
 import can
 import numpy as np
 
+from protocols.errors import HilbridgeError
+
 #: Linux ``CAN_ERR_PROT``: protocol violation (the class of the injected error frames).
 CAN_ERR_PROT = 0x008
 #: Faults kept in :attr:`FaultyBus.log`.
 LOG_LIMIT = 1000
 
 
-class FaultSpecError(ValueError):
+class FaultSpecError(HilbridgeError, ValueError):
     """A fault specification that cannot be used; the message says which field and why."""
 
 
