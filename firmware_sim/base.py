@@ -32,6 +32,9 @@ from protocols.errors import HilbridgeError
 from protocols.frames import Event
 from protocols.wires import Harness
 
+#: A float64 array (the type of every sampled signal and log).
+ArrayF = npt.NDArray[np.float64]
+
 ParamValue = float | int | str | bool
 
 

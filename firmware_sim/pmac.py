@@ -95,6 +95,8 @@ from firmware_sim.motion import (
 from protocols.converter import Converter16
 from protocols.errors import HarnessError, HilbridgeError
 from protocols.frames import (
+    SEVERITY_FATAL,
+    SEVERITY_WARNING,
     Command,
     Conditions,
     Control,
@@ -110,8 +112,6 @@ __all__ = ["I_VARIABLE_SUFFIXES", "LIVE_CONSTANTS", "SEVERITY_FATAL", "SEVERITY_
            "program_duration_s", "program_from_params"]
 
 #: Fault-frame severities used by the PMAC.
-SEVERITY_WARNING = 1
-SEVERITY_FATAL = 2
 
 
 class Axis(enum.IntEnum):

@@ -74,6 +74,11 @@ class NodeState(enum.IntEnum):
     FAULT = 4
 
 
+#: Severity byte of a fault frame: a warning keeps the rig running, a fatal fault stops it.
+SEVERITY_WARNING = 1
+SEVERITY_FATAL = 2
+
+
 class FaultCode(enum.IntEnum):
     """Fault-frame codes."""
 

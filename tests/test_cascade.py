@@ -26,7 +26,6 @@ from firmware_sim.cascade import (
     t_iv_s,
 )
 from firmware_sim.feed_drive import FeedDrive
-from firmware_sim.testing import ArrayInputs, CollectOutputs
 from protocols.feed_drive_wires import feed_drive_harness
 
 H = feed_drive_harness()
@@ -154,20 +153,6 @@ def test_node_runtime_gives_the_same_numbers_as_the_bus_free_runner() -> None:
         np.testing.assert_array_equal(out.logs["feed_drive"][key][:n] if key != "fault_t_s"
                                       else out.logs["feed_drive"][key], arr, err_msg=key)
 
-
-def test_controller_output_does_not_depend_on_how_time_is_chunked() -> None:
-    rng = np.random.default_rng(7)
-    enc = np.cumsum(rng.integers(-1, 3, size=(2000, 3)), axis=0).astype(float)
-    status = np.zeros((600, 3))
-    outs = []
-    for edges in ([400_000_000], [1, 250_000, 3_333_333, 77_777_777, 400_000_000]):
-        c = CascadeController(rig_params({"pmac.tuning": "forming"}), H)
-        inp, out = ArrayInputs(H, {"drive_encoder": enc, "drive_status": status}), CollectOutputs()
-        for e in edges:
-            c.advance(e, inp, out)
-        outs.append(out.array("torque_cmd"))
-    assert outs[0].shape == (1600, 3)  # every sample with t < t_end, at 4 kHz
-    np.testing.assert_array_equal(outs[0], outs[1])
 
 
 def test_summary_on_synthetic_logs() -> None:

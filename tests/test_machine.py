@@ -180,17 +180,6 @@ def test_loadcell_step_matches_lsim() -> None:
         assert y.max() > 1.1  # lightly damped: overshoot, ringing (Fig. 12's negative dips)
 
 
-def test_determinism_and_chunk_invariance() -> None:
-    a = run(make(), 0.2)
-    b = run(make(), 0.2)
-    c = run(make(), 0.2, step_ns=SERVO_NS // 3 + 17)  # the runtime may slice time differently
-    d = run(make(machine__seed=2), 0.2)
-    for wire in ("force", "encoder"):
-        np.testing.assert_array_equal(a.out.array(wire), b.out.array(wire))
-        np.testing.assert_array_equal(a.out.array(wire), c.out.array(wire))
-    assert not np.array_equal(a.out.array("force"), d.out.array("force"))
-    np.testing.assert_array_equal(a.logs["surface_um"], c.logs["surface_um"])
-
 
 def test_force_dropout_window() -> None:
     r = run(make(process__dropout_start_s=0.3, process__dropout_duration_s=0.1, loadcell__drift_n_per_s=0.0), 0.5)

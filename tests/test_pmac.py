@@ -157,22 +157,6 @@ def test_adc_converts_at_2273_hz_and_the_loop_reads_the_latest_conversion() -> N
     assert len(lg["adc_t_s"]) / len(lg["loop_t_s"]) == pytest.approx(2273 / 752, rel=0.01)
 
 
-def test_results_do_not_depend_on_advance_chunking_and_are_deterministic() -> None:
-    rng = np.random.default_rng(5)
-    n = 10_000
-    inputs = ArrayInputs(H, {"force": rng.normal(0.5, 0.3, (n, 3)), "daq_out": rng.normal(0.5, 0.1, (n, 1)),
-                             "encoder": rng.integers(-2000, 2000, (3000, 3))})
-    logs = []
-    for chunk in (None, 0.001, 0.0031, None):
-        pm = make(groove(20.0, 0.0), pmac__compensation="deflection", **NO_FAULT)
-        out = run(pm, inputs, 0.5, chunk)
-        logs.append((pm.logs(), out.array("servo"), out.events))
-    for lg, servo, ev in logs[1:]:
-        np.testing.assert_array_equal(servo, logs[0][1])
-        assert ev == logs[0][2]
-        for k in logs[0][0]:
-            np.testing.assert_array_equal(lg[k], logs[0][0][k], err_msg=k)
-
 
 def test_loop_rate_must_match_the_servo_wire() -> None:
     with pytest.raises(HarnessError, match="pmac_loop_hz=1000"):

@@ -30,9 +30,8 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import numpy.typing as npt
 
-Arr = npt.NDArray[np.float64]
+from firmware_sim.base import ArrayF
 
 
 @dataclass(frozen=True)
@@ -81,7 +80,7 @@ class CorrelationRow:
     note: str = ""
 
 
-def pearson(a: Arr, b: Arr) -> float:
+def pearson(a: ArrayF, b: ArrayF) -> float:
     """Pearson's r of two equal-length series; NaN if either is constant."""
     da = a - a.mean()
     db = b - b.mean()
@@ -89,7 +88,7 @@ def pearson(a: Arr, b: Arr) -> float:
     return float(np.dot(da, db) / den) if den > 0 else float("nan")
 
 
-def time_of_x(pmac: Mapping[str, Arr], x_mm: Arr) -> Arr:
+def time_of_x(pmac: Mapping[str, ArrayF], x_mm: ArrayF) -> ArrayF:
     """t(x) in s along the groove, from the PMAC's loop log (x encoder vs loop time)."""
     from bridge.analysis.groove import groove_window
 
@@ -99,7 +98,7 @@ def time_of_x(pmac: Mapping[str, Arr], x_mm: Arr) -> Arr:
     return np.interp(x_mm, xe_mm, t)
 
 
-def resample(var: Variable, logs: Mapping[str, Mapping[str, Arr]], x_mm: Arr, t_of_x: Arr) -> tuple[Arr, Arr]:
+def resample(var: Variable, logs: Mapping[str, Mapping[str, ArrayF]], x_mm: ArrayF, t_of_x: ArrayF) -> tuple[ArrayF, ArrayF]:
     """(values on the x grid, mask of grid points inside the variable's logged range)."""
     log = logs.get(var.node, {})
     if var.column not in log:
@@ -119,7 +118,7 @@ def resample(var: Variable, logs: Mapping[str, Mapping[str, Arr]], x_mm: Arr, t_
     return np.interp(t_of_x, ts, v), inside
 
 
-def cross_correlation_table(rig: object, run_data: object, logs: Mapping[str, Mapping[str, Arr]],
+def cross_correlation_table(rig: object, run_data: object, logs: Mapping[str, Mapping[str, ArrayF]],
                             variables: Sequence[Variable] = VARIABLES) -> list[CorrelationRow]:
     """Pearson r of every variable with the measured profile z_m(x) (module docstring).
 

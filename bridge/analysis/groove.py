@@ -23,35 +23,33 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from bridge.analysis.hashing import logs_hash, sha256_of_arrays
 from bridge.runtime.node import TRAFFIC_WINDOW_NS
+from firmware_sim.base import ArrayF
 from protocols.errors import HilbridgeError
-
-Arr = npt.NDArray[np.float64]
 
 
 @dataclass
 class RunData:
     """The arrays the report plots and the summary reduces."""
 
-    x_mm: Arr
-    desired_depth_um: Arr
-    measured_depth_um: Arr
-    error_um: Arr
-    encoder_depth_um: Arr
-    measured_deflection_um: Arr
-    forces: dict[str, tuple[Arr, Arr]] = field(default_factory=dict)
-    bus_load: dict[str, tuple[Arr, Arr]] = field(default_factory=dict)
-    predicted_deflection_um: tuple[Arr, Arr] | None = None
+    x_mm: ArrayF
+    desired_depth_um: ArrayF
+    measured_depth_um: ArrayF
+    error_um: ArrayF
+    encoder_depth_um: ArrayF
+    measured_deflection_um: ArrayF
+    forces: dict[str, tuple[ArrayF, ArrayF]] = field(default_factory=dict)
+    bus_load: dict[str, tuple[ArrayF, ArrayF]] = field(default_factory=dict)
+    predicted_deflection_um: tuple[ArrayF, ArrayF] | None = None
 
 
 class NoGroove(HilbridgeError, ValueError):
     """The run never cut a groove (a program without one, or it stopped before its groove step)."""
 
 
-def groove_window(pmac: Mapping[str, Arr]) -> tuple[int, int]:
+def groove_window(pmac: Mapping[str, ArrayF]) -> tuple[int, int]:
     """Index range of the PMAC loop log that was inside the groove step."""
     inside = np.flatnonzero(pmac["in_groove"] > 0.5)
     if inside.size == 0:
@@ -59,7 +57,7 @@ def groove_window(pmac: Mapping[str, Arr]) -> tuple[int, int]:
     return int(inside[0]), int(inside[-1]) + 1
 
 
-def measure_profile(rig: Any, machine: Mapping[str, Arr], x_lo_mm: float, x_hi_mm: float) -> tuple[Arr, Arr]:
+def measure_profile(rig: Any, machine: Mapping[str, ArrayF], x_lo_mm: float, x_hi_mm: float) -> tuple[ArrayF, ArrayF]:
     """(x_mm, measured depth µm) of the groove from the machine's final surface."""
     from firmware_sim.profilometer import Talysurf, measure_groove
 
@@ -116,7 +114,7 @@ def _pmac_k_n(rig: Any) -> float:
                                     p.f("pmac.tilt_deg"))
 
 
-def bus_load_series(rig: Any, run: Any) -> dict[str, tuple[Arr, Arr]]:
+def bus_load_series(rig: Any, run: Any) -> dict[str, tuple[ArrayF, ArrayF]]:
     """Load of every bus per 10 ms window of virtual time, from the frames nodes really sent."""
     from protocols.busload import frame_time_s
 
@@ -127,7 +125,7 @@ def bus_load_series(rig: Any, run: Any) -> dict[str, tuple[Arr, Arr]]:
             t = frame_time_s(int(dlc), fd=bool(fd), extended=bool(ext), brs=bool(fd) and spec.data_bitrate > 0,
                              bitrate=spec.bitrate, data_bitrate=spec.data_bitrate)
             windows[bus][int(win)] += count * t
-    out: dict[str, tuple[Arr, Arr]] = {}
+    out: dict[str, tuple[ArrayF, ArrayF]] = {}
     w_s = TRAFFIC_WINDOW_NS / 1e9
     for bus, wins in windows.items():
         idx = np.array(sorted(wins))
@@ -136,7 +134,7 @@ def bus_load_series(rig: Any, run: Any) -> dict[str, tuple[Arr, Arr]]:
     return out
 
 
-def peak_to_mean(t_s: Arr, f: Arr, rpm: float, t_from: float, t_to: float) -> float:
+def peak_to_mean(t_s: ArrayF, f: ArrayF, rpm: float, t_from: float, t_to: float) -> float:
     """Mean over whole revolutions of the per-revolution peak over the mean force."""
     sel = (t_s >= t_from) & (t_s < t_to)
     t, x = t_s[sel], f[sel]

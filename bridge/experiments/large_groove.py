@@ -16,9 +16,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
-from firmware_sim.base import ParamError, ParamValue
+from firmware_sim.base import ArrayF, ParamError, ParamValue
 from firmware_sim.large_groove import TOOLS, tool_stiffness_n_per_m
 from firmware_sim.large_groove_model import radius_error_um
 from firmware_sim.motion import (
@@ -26,8 +25,6 @@ from firmware_sim.motion import (
     LARGE_GROOVE_FINISH_RADIUS_MM,
     LARGE_GROOVE_ROUGH_RADIUS_MM,
 )
-
-ArrayF = npt.NDArray[np.float64]
 
 DEFAULT_TOOL = "0.8mm"
 #: The load cell's charge-amplifier range for this rig: ±10 V = ±100 N (the 3.0 mm rough

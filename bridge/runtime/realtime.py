@@ -69,7 +69,14 @@ from bridge.runtime.streams import INF, append_samples
 from bridge.transports.reconnect import ReconnectingBus
 from firmware_sim.base import Device, DeviceState
 from protocols.counters import SampleCounter
-from protocols.frames import Fault, FaultCode, NodeState, StreamCodec, event_stamp_us
+from protocols.frames import (
+    SEVERITY_FATAL,
+    Fault,
+    FaultCode,
+    NodeState,
+    StreamCodec,
+    event_stamp_us,
+)
 from protocols.wires import EventKind, Harness, Node, StreamWire
 
 log = logging.getLogger("hilbridge.realtime")
@@ -83,8 +90,6 @@ DEFAULT_SPIN_NS = 50_000
 HEARTBEAT_MISSES = 4
 #: After our link comes back, peers get this long to be heard again (ns).
 LINK_GRACE_NS = 250_000_000
-#: Severity of the fault frames the runtime sends (the PMAC's SEVERITY_FATAL).
-SEVERITY_FATAL = 2
 
 #: Linux error-frame classes (``can_id`` bits of ``include/uapi/linux/can/error.h``).
 ERROR_CLASSES = {

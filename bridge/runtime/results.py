@@ -5,13 +5,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-import numpy as np
-import numpy.typing as npt
-
 from bridge.transports.busmap import Transport
+from firmware_sim.base import ArrayF
 from protocols.errors import HilbridgeError
 
-Logs = dict[str, npt.NDArray[np.float64]]
+#: One node's logs: signal name -> samples.
+Logs = dict[str, ArrayF]
 
 
 class RunError(HilbridgeError, RuntimeError):

@@ -12,10 +12,9 @@ import numpy.typing as npt
 from protocols.frames import (
     StreamCodec,
 )
-from protocols.wires import StreamWire
+from protocols.wires import INDEX_HEADER_BYTES, StreamWire
 
 INF = 1 << 62
-INDEX_BYTES = 2  # a stream frame starts with its first sample's index, little-endian
 
 
 class WireMessage(can.Message):
@@ -107,7 +106,7 @@ class InStream:
     def push_raw(self, data: bytes | bytearray) -> None:
         """The next frame, in order: hold its payload undecoded."""
         self.frames += 1
-        self.raw.append(data[INDEX_BYTES:self.need])
+        self.raw.append(data[INDEX_HEADER_BYTES:self.need])
         self.n += self.shape[0]
 
     def materialize(self) -> None:
