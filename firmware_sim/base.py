@@ -28,9 +28,9 @@ from typing import ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from protocols.errors import HilbridgeError
+from protocols.errors import HarnessError, HilbridgeError
 from protocols.frames import Event
-from protocols.wires import Harness
+from protocols.wires import Harness, WireKind
 
 #: A float64 array (the type of every sampled signal and log).
 ArrayF = npt.NDArray[np.float64]
@@ -168,6 +168,60 @@ class Outputs(ABC):
         """Record a node event (mode change, fault, watchdog) for the run's log."""
 
 
+
+class PinDirection(enum.Enum):
+    IN = "in"
+    OUT = "out"
+
+
+@dataclass(frozen=True)
+class Pin:
+    """One stream pin of a device, declared next to its ``PARAMS`` (like a HAL component's pins).
+
+    ``wire`` is the harness wire on that pin; ``kind`` and ``channels`` are what the device's code
+    assumes (e.g. three analog channels F_x, F_y, F_z). :func:`check_pins` holds them against the
+    harness once, when the device is built.
+    """
+
+    wire: str
+    direction: PinDirection
+    kind: WireKind
+    channels: int
+    doc: str = ""
+
+
+def pin_in(wire: str, kind: WireKind, channels: int, doc: str = "") -> Pin:
+    return Pin(wire, PinDirection.IN, kind, channels, doc)
+
+
+def pin_out(wire: str, kind: WireKind, channels: int, doc: str = "") -> Pin:
+    return Pin(wire, PinDirection.OUT, kind, channels, doc)
+
+
+def check_pins(node: str, pins: tuple[Pin, ...], harness: Harness) -> None:
+    """Raise HarnessError unless the harness routes exactly ``pins`` to ``node``.
+
+    Every declared pin must be a wire of the harness with the declared kind and channel count,
+    produced by ``node`` (OUT) or consumed by it (IN); and every stream wire the harness routes
+    to or from ``node`` must be declared.
+    """
+    declared = {p.wire for p in pins}
+    for p in pins:
+        w = harness.wire(p.wire)
+        if p.direction is PinDirection.OUT and w.producer != node:
+            raise HarnessError(f"{node}: output pin {p.wire!r} is produced by {w.producer!r} in this harness")
+        if p.direction is PinDirection.IN and node not in w.consumers:
+            raise HarnessError(f"{node}: input pin {p.wire!r} is not routed to {node} (consumers: "
+                               f"{', '.join(w.consumers)})")
+        if w.kind is not p.kind or len(w.channels) != p.channels:
+            raise HarnessError(f"{node}: wire {p.wire!r} must be {p.kind.value} with {p.channels} channel(s), "
+                               f"got {w.kind.value} with {len(w.channels)}")
+    routed = {w.name for w in (*harness.inputs_of(node), *harness.outputs_of(node))}
+    if routed - declared:
+        raise HarnessError(f"{node}: the harness routes {', '.join(sorted(routed - declared))} to this device, "
+                           "which has no pin for it")
+
+
 class DeviceState(enum.Enum):
     READY = "ready"
     RUNNING = "running"
@@ -178,14 +232,17 @@ class DeviceState(enum.Enum):
 class Device(ABC):
     """Base class of the emulated devices.
 
-    Subclasses declare ``name`` (their node name in the harness) and ``PARAMS``, keep
+    Subclasses declare ``name`` (their node name in the harness), ``PARAMS`` and ``PINS``, keep
     all state in attributes set by :meth:`reset`, and implement :meth:`advance`.
     """
 
     name: ClassVar[str]
     PARAMS: ClassVar[tuple[Param, ...]] = ()
+    #: the device's stream pins (checked against the harness once, in ``__init__``)
+    PINS: ClassVar[tuple[Pin, ...]] = ()
 
     def __init__(self, params: Params, harness: Harness) -> None:
+        check_pins(self.name, self.PINS, harness)
         self.params = params
         self.harness = harness
         self.state = DeviceState.READY

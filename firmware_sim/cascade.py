@@ -78,6 +78,8 @@ from firmware_sim.base import (
     ParamError,
     Params,
     ParamValue,
+    pin_in,
+    pin_out,
 )
 from firmware_sim.feed_drive import AXES, MASS_KG, PEAK_TORQUE_NM, axis_inertia_kg_m2
 from firmware_sim.trajectory import PathProgram, Phase, hemisphere_program, step_program
@@ -172,6 +174,11 @@ class CascadeController(Device):
     """Position PID -> velocity PID per axis, a path generator, and the CNC's overload halt."""
 
     name = "pmac"
+    PINS = (
+        pin_in("drive_encoder", WireKind.ENCODER, 3, "x, y, z motor encoders (counts)"),
+        pin_in("drive_status", WireKind.DISCRETE, 3, "drive status flags per axis"),
+        pin_out("torque_cmd", WireKind.ANALOG, 3, "x, y, z torque commands (volts)"),
+    )
     PARAMS = (
         Param("pmac.servo_hz", 4000.0, "Hz", 100.0, 20_000.0,
               "servo rate: torque_cmd and drive_encoder run at it (the harness is built from it)",
@@ -222,8 +229,6 @@ class CascadeController(Device):
         self._w_cmd = h.wire("torque_cmd")
         self._w_enc = h.wire("drive_encoder")
         self._w_stat = h.wire("drive_status")
-        if self._w_cmd.kind is not WireKind.ANALOG or self._w_enc.kind is not WireKind.ENCODER:
-            raise HarnessError("pmac (cascade): torque_cmd must be an analog wire and drive_encoder an encoder wire")
         self.period_ns = self._w_cmd.period_ns
         if self.period_ns != round(1e9 / p.f("pmac.servo_hz")) or self._w_enc.period_ns != self.period_ns:
             raise HarnessError(

@@ -38,7 +38,16 @@ from typing import Any, ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Param, ParamError
+from firmware_sim.base import (
+    Device,
+    DeviceState,
+    Inputs,
+    Outputs,
+    Param,
+    ParamError,
+    pin_in,
+    pin_out,
+)
 from firmware_sim.cutting import depth_um_from_force, normal_stiffness_n_per_m
 from firmware_sim.dsp import (
     AdcDac16,
@@ -51,6 +60,7 @@ from firmware_sim.dsp import (
     tau_s_from_alpha,
 )
 from protocols.frames import Command, Conditions, Control, Event, Mode
+from protocols.wires import WireKind
 
 ArrayF = npt.NDArray[np.float64]
 
@@ -73,6 +83,10 @@ class Daq(Device):
     """The DAQ node. See the module docstring for the interface and the chain."""
 
     name = "daq"
+    PINS = (
+        pin_in("force", WireKind.ANALOG, 3, "load cell F_x, F_y, F_z"),
+        pin_out("daq_out", WireKind.ANALOG, 1, "predicted deflection or depth (D/A volts)"),
+    )
     PARAMS: ClassVar[tuple[Param, ...]] = (
         Param("daq.sample_hz", 10_000.0, "Hz", 100.0, 100_000.0,
               "A/D, DSP and D/A sample rate; must equal the harness's daq_out wire rate",

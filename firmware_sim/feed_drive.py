@@ -60,7 +60,17 @@ from collections.abc import Mapping
 import numpy as np
 import numpy.typing as npt
 
-from firmware_sim.base import Device, Inputs, Outputs, Param, ParamError, Params, ParamValue
+from firmware_sim.base import (
+    Device,
+    Inputs,
+    Outputs,
+    Param,
+    ParamError,
+    Params,
+    ParamValue,
+    pin_in,
+    pin_out,
+)
 from protocols.errors import HarnessError
 from protocols.feed_drive_wires import DriveStatus
 from protocols.frames import Event, Fault, FaultCode, event_stamp_us
@@ -153,6 +163,11 @@ class FeedDrive(Device):
     """Three feed axes: current loop, PMSM, ball screw, slide, friction, gravity, encoder, failsafe."""
 
     name = "feed_drive"
+    PINS = (
+        pin_in("torque_cmd", WireKind.ANALOG, 3, "x, y, z torque commands (volts)"),
+        pin_out("drive_encoder", WireKind.ENCODER, 3, "x, y, z motor encoders (counts)"),
+        pin_out("drive_status", WireKind.DISCRETE, 3, "drive status flags per axis"),
+    )
     PARAMS = (
         Param("feed_drive.plant_step_us", 25.0, "us", 0.5, 250.0,
               "plant integration step; must divide the encoder and status periods",
@@ -207,9 +222,6 @@ class FeedDrive(Device):
         self._w_cmd = h.wire("torque_cmd")
         self._w_enc = h.wire("drive_encoder")
         self._w_stat = h.wire("drive_status")
-        if self._w_cmd.kind is not WireKind.ANALOG or self._w_enc.kind is not WireKind.ENCODER \
-                or self._w_stat.kind is not WireKind.DISCRETE:
-            raise HarnessError("feed_drive: torque_cmd must be analog, drive_encoder encoder, drive_status discrete")
         self.lead_m = p.f("feed_drive.screw_lead_mm") * 1e-3
         self.cpr = p.i("feed_drive.encoder_counts_per_rev")
         upc = self.lead_m * 1e6 / self.cpr

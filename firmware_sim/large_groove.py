@@ -40,7 +40,16 @@ from typing import Any, ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Param, ParamError, Params
+from firmware_sim.base import (
+    Device,
+    DeviceState,
+    Inputs,
+    Outputs,
+    Param,
+    ParamError,
+    Params,
+    Pin,
+)
 from firmware_sim.cutting import Material, ToolGeometry, WaveformTable
 from firmware_sim.large_groove_model import (
     FIG6_TREND_N_PER_M,
@@ -119,6 +128,7 @@ class LargeGrooveMachine(Device):
     """Nanoform 600 with one ball tool cutting the rough or the finish pass of a large groove."""
 
     name: ClassVar[str] = "machine"
+    PINS: ClassVar[tuple[Pin, ...]] = Machine.PINS
     PARAMS: ClassVar[tuple[Param, ...]] = (
         Param("large_groove.tool", "0.8mm", doc="which tool and pass: 3.0mm = rough pass along x, 0.8mm = finish "
               "sweep of γ over the rough pass's section", choices=TOOLS, source="Hood 2003 §5.7, Fig. 56"),

@@ -44,7 +44,18 @@ from typing import Any, ClassVar
 import numpy as np
 import numpy.typing as npt
 
-from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Param, ParamError, Params
+from firmware_sim.base import (
+    Device,
+    DeviceState,
+    Inputs,
+    Outputs,
+    Param,
+    ParamError,
+    Params,
+    Pin,
+    pin_in,
+    pin_out,
+)
 from firmware_sim.cutting import (
     CoupledCut,
     Material,
@@ -58,7 +69,7 @@ from firmware_sim.cutting import (
 from firmware_sim.dsp import NormalStream
 from firmware_sim.plant import zoh_terms
 from protocols.frames import Command, Conditions, Control, Event
-from protocols.wires import Harness
+from protocols.wires import Harness, WireKind
 
 ArrayF = npt.NDArray[np.float64]
 Plan = tuple[tuple[int, ...], tuple[int, ...], tuple[float, ...]]
@@ -102,6 +113,11 @@ class Machine(Device):
     """Nanoform 600 DTM with Westwind spindle, 0.8 mm ball end mill and Kistler load cell."""
 
     name: ClassVar[str] = "machine"
+    PINS: ClassVar[tuple[Pin, ...]] = (
+        pin_in("servo", WireKind.ANALOG, 3, "x, y, z amplifier commands (volts)"),
+        pin_out("force", WireKind.ANALOG, 3, "load cell F_x, F_y, F_z (charge amplifier volts)"),
+        pin_out("encoder", WireKind.ENCODER, 3, "x, y, z slide position (counts)"),
+    )
     PARAMS: ClassVar[tuple[Param, ...]] = (
         Param("machine.seed", 1, "", 0, 2**63 - 1, "seed of all noise (load cell, drift, workpiece form)",
               source="modelling choice"),

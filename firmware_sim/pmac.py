@@ -76,6 +76,8 @@ from firmware_sim.base import (
     ParamError,
     Params,
     ParamValue,
+    pin_in,
+    pin_out,
 )
 from firmware_sim.blocks import FirstOrderFilter, Pid
 from firmware_sim.motion import (
@@ -290,6 +292,12 @@ class Pmac(Device):
     """The emulated PMAC with its custom motion program (module docstring)."""
 
     name = "pmac"
+    PINS = (
+        pin_in("encoder", WireKind.ENCODER, 3, "x, y, z slide position (counts)"),
+        pin_in("force", WireKind.ANALOG, 3, "load cell F_x, F_y, F_z into the ACC-28A A/D"),
+        pin_in("daq_out", WireKind.ANALOG, 1, "the DAQ's predicted deflection or depth into the A/D"),
+        pin_out("servo", WireKind.ANALOG, 3, "x, y, z amplifier commands (DAC volts)"),
+    )
     PARAMS = (
         Param("pmac.loop_hz", 752.0, "Hz", 1.0, 20_000.0,
               "motion-program loop rate = force sampling and control rate; must equal the servo wire's rate",
@@ -356,15 +364,7 @@ class Pmac(Device):
 
     def _check_harness(self) -> None:
         h = self.harness
-        servo = h.wire("servo")
-        enc = h.wire("encoder")
-        force = h.wire("force")
-        daq = h.wire("daq_out")
-        for w, n, kind in ((servo, 3, WireKind.ANALOG), (enc, 3, WireKind.ENCODER),
-                           (force, 3, WireKind.ANALOG), (daq, 1, WireKind.ANALOG)):
-            if len(w.channels) != n or w.kind is not kind:
-                raise HarnessError(f"pmac: wire {w.name!r} must be {kind.value} with {n} channel(s), "
-                                   f"got {w.kind.value} with {len(w.channels)}")
+        servo = h.wire("servo")  # kinds and channels: PINS
         loop_ns = round(1e9 / self.params.f("pmac.loop_hz"))
         if loop_ns != servo.period_ns:
             raise HarnessError(

@@ -16,6 +16,7 @@ flags), so each device runs alone, bus-free (firmware_sim.testing).
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
@@ -24,8 +25,9 @@ import pytest
 
 from bridge.experiments.registry import EXPERIMENTS, experiment_rig
 from bridge.rig.config import Rig
-from firmware_sim.base import Device, Inputs
+from firmware_sim.base import Device, Inputs, check_pins
 from firmware_sim.testing import ArrayInputs, CollectOutputs
+from protocols.errors import HarnessError
 from protocols.wires import WireKind
 
 T_END_NS = 300_000_000  # 0.3 s: past every program's start-up, short enough for CI
@@ -162,3 +164,18 @@ def test_every_device_class_of_every_rig_is_covered() -> None:
     classes = {EXPERIMENTS[e].spec.devices[n] for e, n in CASES.values()}
     every = {path for exp in EXPERIMENTS.values() for path in exp.spec.devices.values()}
     assert classes == every
+
+
+def test_pins_match_the_harness_and_a_mismatch_is_refused_by_name(case: str) -> None:
+    rig, node, dev = _make(case)
+    routed = {w.name for w in (*rig.harness.inputs_of(node), *rig.harness.outputs_of(node))}
+    assert {p.wire for p in dev.PINS} == routed
+    for pin in dev.PINS:
+        w = rig.harness.wire(pin.wire)
+        other = ("a",) if len(w.channels) > 1 else ("a", "b")
+        bad = dataclasses.replace(rig.harness, wires=tuple(
+            dataclasses.replace(x, channels=other) if x.name == pin.wire else x for x in rig.harness.wires))
+        with pytest.raises(HarnessError, match=rf"{node}: wire '{pin.wire}' must be {pin.kind.value}"):
+            check_pins(node, dev.PINS, bad)
+    with pytest.raises(HarnessError, match="has no pin"):
+        check_pins(node, dev.PINS[1:], rig.harness)
