@@ -1,4 +1,4 @@
-"""The experiments ``hilbridge run`` knows, and what a run reports.
+"""Running an experiment end to end: its rig, the run, the recording, the summary and the report.
 
 An experiment is a rig (devices + harness) plus parameter values (the motion program,
 the compensation mode). Everything else is an ordinary rig parameter (``--set``).

@@ -1,4 +1,4 @@
-"""Run recordings: ``hilbridge run … --record run.mcap`` and reading them back.
+"""Run recordings: ``hilbridge run … --record run.mcap`` (reading them back: reader.py).
 
 A run recording is an MCAP file (written with :class:`bridge.recording.mcap_io.McapRecorder`) that
 holds everything needed to look at a run again without rerunning it:
