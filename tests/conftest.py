@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import sys
+from collections.abc import Generator
 from pathlib import Path
 
 import pytest
@@ -25,6 +26,30 @@ VCAN_HOWTO = (
     "sudo ip link set vcan0 mtu 72 && sudo ip link set up vcan0`, or run the vcan tests inside "
     "a Linux VM that has it: `bash tools/vcan_vm.sh` (what `bash .ci/run` does; see docs/ci.md)"
 )
+
+
+#: What ``pytest.importorskip`` says when the module is missing (pytest's own wording).
+IMPORTORSKIP_PREFIX = "could not import "
+
+
+def in_ci() -> bool:
+    """True where CI runs the suite (``.ci/run`` sets CI=true, as CI services do)."""
+    return os.environ.get("CI", "").lower() == "true"
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item: pytest.Item, call: pytest.CallInfo[None]
+                              ) -> Generator[None, pytest.TestReport, pytest.TestReport]:
+    """In CI a test skipped for a missing package fails instead: CI installs every extra
+    (``pip install -e .[all]``), so such a skip means a feature went untested there."""
+    report = yield
+    if report.skipped and in_ci() and call.excinfo is not None:
+        reason = str(call.excinfo.value)
+        if reason.startswith(IMPORTORSKIP_PREFIX):
+            report.outcome = "failed"
+            report.longrepr = (f"skipped for a missing package, which CI does not allow: {reason}; "
+                               "add the package to an extra in pyproject.toml (CI installs .[all])")
+    return report
 
 
 @pytest.hookimpl(trylast=True)  # after -m deselection: only selected vcan tests count

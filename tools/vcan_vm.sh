@@ -36,7 +36,7 @@ SELF="$ROOT/tools/vcan_vm.sh"
 OUT="$ROOT/out/vcan-vm"
 # Debian packages the host needs: qemu and a kernel with vcan.ko to boot; the guest runs the
 # host's own busybox (initramfs), modprobe and ip over the shared root filesystem.
-DEBS=(qemu-system-x86 linux-image-amd64 busybox-static kmod iproute2)
+DEBS=(qemu-system-x86 linux-image-amd64 busybox-static kmod iproute2 can-utils)
 # 9p mount options virtme-ng's init uses, plus cache=loose: see remount_cached.
 NINEP_OPTS="trans=virtio,version=9p2000.L,access=any,msize=512000"
 
