@@ -135,7 +135,7 @@ def stream_signals(wire: StreamWire) -> list[SignalInfo]:
 
 def event_signals(frame: EventFrame) -> list[SignalInfo]:
     """Signals of an event frame in frame order."""
-    return [SignalInfo(n, u, s) for n, u, s in EVENT_FIELDS[frame.kind]]
+    return [SignalInfo(f.name, f.unit, f.scale) for f in EVENT_FIELDS[frame.kind]]
 
 
 def signals_of(item: StreamWire | EventFrame) -> list[SignalInfo]:
@@ -260,7 +260,7 @@ class FrameDecoder:
         layout = EVENT_LAYOUTS[frame.kind]
         codec = self._event_codecs[frame.name]
         self._check_length(f"event frame {frame.name!r}", frame, data, layout.size, codec.dlc)
-        raw = dict(zip((n for n, _, _ in EVENT_FIELDS[frame.kind]), layout.unpack_from(data, 0), strict=True))
+        raw = dict(zip((f.name for f in EVENT_FIELDS[frame.kind]), layout.unpack_from(data, 0), strict=True))
         labels: dict[str, str] = {}
         for fname, (cls, closed) in EVENT_ENUMS[frame.kind].items():
             value = raw[fname]

@@ -17,6 +17,7 @@ from __future__ import annotations
 import enum
 import struct
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import numpy.typing as npt
@@ -181,12 +182,43 @@ _EVENT_LAYOUTS = {
     EventKind.FAULT: FAULT_LAYOUT,
 }
 
-#: Field names, units and scale for each event kind (shared by the decoder and the DBC).
-EVENT_FIELDS: dict[EventKind, tuple[tuple[str, str, float], ...]] = {
-    EventKind.CONTROL: (("command", "", 1.0), ("mode", "", 1.0), ("sequence", "", 1.0), ("time_us", "us", 1.0)),
-    EventKind.CONDITIONS: (("spindle_rpm", "rpm", 1.0), ("feed_mm_per_min", "mm/min", 0.1), ("time_us", "us", 1.0)),
-    EventKind.HEARTBEAT: (("state", "", 1.0), ("error_flags", "", 1.0), ("counter", "", 1.0), ("time_us", "us", 1.0)),
-    EventKind.FAULT: (("code", "", 1.0), ("detail", "", 1.0), ("severity", "", 1.0), ("time_us", "us", 1.0)),
+class EventField(NamedTuple):
+    """One field of an event frame: its name, unit, engineering units per raw count, and what
+    it means (the DBC's signal comment)."""
+
+    name: str
+    unit: str
+    scale: float
+    doc: str
+
+
+_TIME_US = EventField("time_us", "us", 1.0, "producer's time stamp when the frame was sent, in us, modulo 2^32")
+
+#: The fields of each event kind, in layout order (shared by the decoder, the DBC and the docs).
+EVENT_FIELDS: dict[EventKind, tuple[EventField, ...]] = {
+    EventKind.CONTROL: (
+        EventField("command", "", 1.0, "what the PMAC asks of the other nodes (Command)"),
+        EventField("mode", "", 1.0, "compensation mode in force (Mode): the DAQ's output and the PMAC's error law"),
+        EventField("sequence", "", 1.0, "number of this control frame, +1 per frame, modulo 65536"),
+        _TIME_US,
+    ),
+    EventKind.CONDITIONS: (
+        EventField("spindle_rpm", "rpm", 1.0, "spindle speed the PMAC commands"),
+        EventField("feed_mm_per_min", "mm/min", 0.1, "feed rate the PMAC commands"),
+        _TIME_US,
+    ),
+    EventKind.HEARTBEAT: (
+        EventField("state", "", 1.0, "the producer's state (NodeState)"),
+        EventField("error_flags", "", 1.0, "error flags of the producer, 0 when none is set"),
+        EventField("counter", "", 1.0, "number of this heartbeat, +1 per frame, modulo 65536"),
+        _TIME_US,
+    ),
+    EventKind.FAULT: (
+        EventField("code", "", 1.0, "what went wrong (FaultCode; other codes allowed)"),
+        EventField("detail", "", 1.0, "code-specific detail, e.g. the motor number 1..3 of a following error"),
+        EventField("severity", "", 1.0, "1 warning (the run goes on), 2 fatal (the producer stops)"),
+        _TIME_US,
+    ),
 }
 
 
@@ -275,5 +307,5 @@ class EventCodec:
 
     def fields(self, event: Event) -> dict[str, float]:
         """Event as named engineering values (for decode tools and cantools comparison)."""
-        names = [n for n, _, _ in EVENT_FIELDS[self.frame.kind]]
+        names = [f.name for f in EVENT_FIELDS[self.frame.kind]]
         return {n: float(getattr(event, n)) for n in names}

@@ -4,15 +4,21 @@ from __future__ import annotations
 
 import importlib.util
 from pathlib import Path
+from typing import cast
 
+import can
 import cantools
 import numpy as np
 import pytest
 
+from bridge.experiments import experiment_rig
+from bridge.run import run_rig
+from bridge.transport import Transport
 from protocols.dbc import generate_dbc
 from protocols.decode import FrameDecoder
 from protocols.errors import HarnessError
 from protocols.frames import (
+    EVENT_FIELDS,
     Command,
     Conditions,
     Control,
@@ -24,7 +30,15 @@ from protocols.frames import (
     NodeState,
     StreamCodec,
 )
-from protocols.wires import BusSpec, EventKind, Harness, StreamWire, WireKind, thesis_harness
+from protocols.wires import (
+    BusSpec,
+    EventFrame,
+    EventKind,
+    Harness,
+    StreamWire,
+    WireKind,
+    thesis_harness,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 H = thesis_harness()
@@ -34,9 +48,17 @@ DEC = FrameDecoder(H)
 RTOL = 1e-12
 
 
+def _load(name: str) -> cantools.database.can.Database:
+    """A committed DBC, loaded by cantools in strict mode (overlapping signals and bits
+    beyond the frame are errors)."""
+    db = cantools.database.load_file(str(REPO / "protocols" / name), strict=True)
+    assert isinstance(db, cantools.database.can.Database)
+    return db
+
+
 @pytest.fixture(scope="module")
 def db() -> cantools.database.can.Database:
-    return cantools.database.load_file(str(REPO / "protocols" / "hilbridge.dbc"))
+    return _load("hilbridge.dbc")
 
 
 def _gen_doc_module():  # type: ignore[no-untyped-def]
@@ -47,9 +69,79 @@ def _gen_doc_module():  # type: ignore[no-untyped-def]
     return mod
 
 
-def test_committed_dbc_is_the_generated_one() -> None:
-    committed = (REPO / "protocols" / "hilbridge.dbc").read_text(encoding="ascii")
-    assert committed == generate_dbc(H), "protocols/hilbridge.dbc is stale: run python tools/gen_protocol_doc.py"
+DBC_FILES = {"hilbridge.dbc": None, "hilbridge_sensor.dbc": "sensor", "hilbridge_control.dbc": "control"}
+
+
+@pytest.mark.parametrize("name", sorted(DBC_FILES))
+def test_committed_dbc_is_the_generated_one(name: str) -> None:
+    committed = (REPO / "protocols" / name).read_text(encoding="ascii")
+    assert committed == generate_dbc(H, bus=DBC_FILES[name]), \
+        f"protocols/{name} is stale: run python tools/gen_protocol_doc.py"
+
+
+def _harness_period_ms(item: StreamWire | EventFrame) -> float | None:
+    """The frame period from the harness: samples per frame over the sample rate for a stream
+    wire, one over the rate for an event frame with a rate, None for a sporadic one."""
+    if isinstance(item, StreamWire):
+        return item.samples_per_frame / item.rate_hz * 1e3
+    return 1e3 / item.rate_hz if item.rate_hz else None
+
+
+@pytest.mark.parametrize("name", sorted(DBC_FILES))
+def test_strict_load_cycle_times_formats_comments(name: str) -> None:
+    """cantools loads every file strictly; every message's cycle time, frame format and bus
+    type follow from the harness, and every signal has a comment and the harness's unit."""
+    db = _load(name)
+    bus = DBC_FILES[name]
+    items = [x for x in H.items() if bus is None or x.bus == bus]
+    assert sorted(m.name for m in db.messages) == sorted(x.name for x in items)
+    for x in items:
+        m = db.get_message_by_name(x.name)
+        want = _harness_period_ms(x)
+        if want is None:
+            assert m.cycle_time is None, x.name
+        else:
+            assert m.cycle_time == pytest.approx(want, rel=1e-12), x.name
+        fd = isinstance(x, StreamWire) and StreamCodec(x).is_fd
+        assert m.is_fd is fd and H.bus(x.bus).fd >= fd, x.name
+        assert m.dbc is not None and m.dbc.attributes["VFrameFormat"].value == (14 if fd else 0), x.name
+        units = ([x.unit] * len(x.signal_names()) if isinstance(x, StreamWire)
+                 else [f.unit for f in EVENT_FIELDS[x.kind]])
+        signals = m.signals[1:] if isinstance(x, StreamWire) else m.signals
+        assert [s.unit or "" for s in signals] == units, x.name
+        for s in m.signals:
+            assert s.comment and len(s.comment) > 10, f"{x.name}.{s.name} has no comment"
+    fd_buses = {b.name for b in H.buses if b.fd and (bus is None or b.name == bus)}
+    assert db.dbc is not None and db.dbc.attributes["BusType"].value == ("CAN FD" if fd_buses else "CAN")
+    if bus is not None:
+        assert db.buses[0].name == f"hilbridge_{bus}" and db.buses[0].baudrate == H.bus(bus).bitrate
+
+
+def test_cycle_times_are_what_a_run_sends() -> None:
+    """The frames of a 0.2 s run, decoded with the DBC: stream frames advance their sample index
+    by one frame's worth and heartbeats their time stamp by one period per cycle time."""
+    db = _load("hilbridge.dbc")
+    rig = experiment_rig("linear-groove", duration_s=0.2, seed=1)
+    frames: dict[str, list[bytes]] = {}
+
+    def on_frame(bus: str, msg: can.Message, sent: bool) -> None:
+        frames.setdefault(db.get_message_by_frame_id(msg.arbitration_id).name, []).append(bytes(msg.data))
+
+    run_rig(rig, Transport.VIRTUAL, on_frame=on_frame)
+    checked = 0
+    for m in db.messages:
+        if m.cycle_time is None:
+            continue
+        decoded = [cast(dict[str, float], m.decode(d, decode_choices=False)) for d in frames[m.name]]
+        if "index" in decoded[0]:
+            w = rig.harness.wire(m.name)
+            steps = np.diff(np.unwrap([float(d["index"]) for d in decoded], period=65536))
+            step_ms = np.median(steps) / w.rate_hz * 1e3
+        else:
+            step_ms = np.median(np.diff([float(d["time_us"]) for d in decoded])) / 1e3
+        assert len(decoded) >= 10 and step_ms == pytest.approx(m.cycle_time, rel=1e-9), m.name
+        checked += 1
+    assert checked == 7  # 4 stream wires, 3 heartbeats
 
 
 def test_committed_protocol_doc_is_the_generated_one() -> None:

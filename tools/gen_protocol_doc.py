@@ -1,4 +1,4 @@
-"""Generate docs/protocol.md and protocols/hilbridge.dbc from the wire contract.
+"""Generate docs/protocol.md and protocols/hilbridge*.dbc from the wire contract.
 
     python tools/gen_protocol_doc.py            # rewrite both files
     python tools/gen_protocol_doc.py --check    # exit 1 if either is out of date
@@ -20,7 +20,7 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 from protocols.busload import bus_loads, format_budget, frame_bits, frame_time_s  # noqa: E402
-from protocols.dbc import generate_dbc  # noqa: E402
+from protocols.dbc import cycle_time_ms, frame_format, generate_dbc  # noqa: E402
 from protocols.decode import EVENT_ENUMS, EVENT_LAYOUTS  # noqa: E402
 from protocols.frames import EVENT_FIELDS, EventCodec, StreamCodec  # noqa: E402
 from protocols.wires import Harness, thesis_harness  # noqa: E402
@@ -60,10 +60,10 @@ def _events(h: Harness) -> str:
     for e in h.events:
         fields = []
         pos = 0
-        for (name, unit, scale), code in zip(EVENT_FIELDS[e.kind], EVENT_LAYOUTS[e.kind].format[1:], strict=True):
+        for f, code in zip(EVENT_FIELDS[e.kind], EVENT_LAYOUTS[e.kind].format[1:], strict=True):
             size = {"B": 1, "H": 2, "I": 4}[code]
-            extra = f" ×{_g(scale)}" if scale != 1 else ""
-            fields.append(f"{name}[{pos}:{pos + size}]{extra}{' ' + unit if unit else ''}")
+            extra = f" ×{_g(f.scale)}" if f.scale != 1 else ""
+            fields.append(f"{f.name}[{pos}:{pos + size}]{extra}{' ' + f.unit if f.unit else ''}")
             pos += size
         rate = _g(e.rate_hz) if e.rate_hz else "sporadic"
         rows.append([f"`{e.name}`", e.kind.value, f"0x{e.can_id:03X}", e.bus, e.producer, ", ".join(e.consumers),
@@ -116,6 +116,30 @@ def _force_note(h: Harness) -> str:
         f"{w.samples_per_frame} samples into one {fd.dlc_bytes}-byte CAN FD frame with a "
         f"{bus.data_bitrate / 1e6:g} Mbit/s data phase brings it to {100 * fd.load:.1f} % of the {bus.name} bus."
     )
+
+
+def _dbc_table(h: Harness) -> str:
+    rows = []
+    for x in (*h.wires, *h.events):
+        period = cycle_time_ms(x)
+        rows.append([f"`{x.name}`", x.bus, frame_format(x), "-" if period is None else f"{period:.6g}"])
+    files = ", ".join(f"`{p.relative_to(REPO).as_posix()}`" for p in dbc_files(h))
+    return (f"Committed: {files} (all buses, then one per bus).\n\n"
+            + _table(["frame", "bus", "VFrameFormat", "GenMsgCycleTime ms"], rows, {3}))
+
+
+def _event_field_docs() -> str:
+    rows = [[kind.value, f"`{f.name}`", f.unit or "-", f.doc] for kind, fields in EVENT_FIELDS.items()
+            for f in fields]
+    return "Event fields:\n\n" + _table(["kind", "field", "unit", "meaning"], rows)
+
+
+def dbc_files(h: Harness) -> dict[Path, str]:
+    """The committed DBC files: all buses in one, then one per bus."""
+    out = {DBC: generate_dbc(h)}
+    for b in h.buses:
+        out[DBC.with_name(f"{DBC.stem}_{b.name}.dbc")] = generate_dbc(h, bus=b.name)
+    return out
 
 
 def render() -> str:
@@ -178,22 +202,29 @@ this table for any rig and refuses a rig whose bus load exceeds the bus's ceilin
 {format_budget(bus_loads(h), markdown=True)}
 {_force_note(h)}
 
-## DBC: one file for two buses
+## DBC files
 
+{_dbc_table(h)}
 A DBC database has a single ID space, so `generate_dbc()` puts all buses in one file only
 when no ID is used on two buses (true of the thesis harness) and records each frame's bus
-in the `HilbridgeBus` message attribute; CAN FD frames carry `VFrameFormat` =
-`StandardCAN_FD`/`ExtendedCAN_FD` and `CANFD_BRS`. A harness that reuses an ID across buses
-is refused with a message naming both frames; write one DBC per bus instead:
-`hilbridge dbc --bus sensor -o sensor.dbc`.
-"""
+in the `HilbridgeBus` message attribute. Every frame carries `VFrameFormat`
+(`StandardCAN` on the classic control bus, `StandardCAN_FD` on the sensor bus) and FD
+frames `CANFD_BRS`; frames sent at a fixed rate carry `GenMsgCycleTime`, the period in ms
+(a FLOAT: 1/752 Hz and 1/2500 Hz are not whole milliseconds). A file's `BusType` is
+`CAN FD` if any of its buses is, so for a tool that sets up a bus from the DBC use the
+per-bus file: `hilbridge_control.dbc` is `BusType "CAN"`. Every signal has a comment
+(channel, unit, which sample of the frame; event fields as below). A harness that reuses
+an ID across buses is refused with a message naming both frames; write one DBC per bus
+instead: `hilbridge dbc --bus sensor -o sensor.dbc`.
+
+{_event_field_docs()}"""
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--check", action="store_true", help="only check that the committed files are up to date")
     args = ap.parse_args(argv)
-    wanted = {DOC: render(), DBC: generate_dbc(thesis_harness())}
+    wanted = {DOC: render(), **dbc_files(thesis_harness())}
     stale = [p for p, text in wanted.items() if not p.is_file() or p.read_text(encoding="utf-8") != text]
     if args.check:
         for p in stale:
