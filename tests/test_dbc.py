@@ -11,9 +11,9 @@ import cantools
 import numpy as np
 import pytest
 
-from bridge.experiments import experiment_rig
-from bridge.run import run_rig
-from bridge.transport import Transport
+from bridge.experiments.registry import experiment_rig
+from bridge.rig.orchestrate import run_rig
+from bridge.transports.busmap import Transport
 from protocols.dbc import generate_dbc
 from protocols.decode import FrameDecoder
 from protocols.errors import HarnessError
