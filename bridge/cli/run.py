@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from bridge.cli.common import add_param_args, add_run_args, fail
@@ -63,6 +64,11 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     except (ParamError, ValueError) as exc:
         return fail(str(exc))
+    errors = {n: k for n, k in summary.get("frame_errors", {}).items() if k}
+    if errors:
+        print(f"warning: {sum(errors.values())} received frames could not be used and were ignored "
+              f"({', '.join(f'{n} {k}' for n, k in errors.items())}): IDs not in the harness or data that does "
+              "not decode, from another sender on the bus; frame_errors in the summary", file=sys.stderr)
     text = json.dumps(summary, indent=2, default=float)
     if args.summary is not None:
         args.summary.parent.mkdir(parents=True, exist_ok=True)

@@ -94,6 +94,8 @@ def run_experiment(
                            f"{', '.join(external)}, played by a real device"}
             if external:
                 summary["external"] = external
+            # frames a node received but could not use: IDs not in the harness, data that does not decode
+            summary["frame_errors"] = {n: int(s.get("frame_errors", 0)) for n, s in out.stats.items()}
             if realtime:
                 from bridge.runtime.realtime import realtime_summary
 

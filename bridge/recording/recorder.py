@@ -312,7 +312,7 @@ class RunRecorder:
                 "frames": dict(run.frames), "stats": run.stats, "logs": run.logs}
         self._end(("finish", self._seq, self._buf, info, dict(summary) if summary is not None else None))
         sent = sum(int(v) for v in run.frames.values())
-        recorded = int(self.result.get("frames_recorded", 0))
+        recorded = int(self.result.get("run_frames", 0))
         if recorded < sent:
             warnings.warn(f"{self.path}: recorded {recorded} of the {sent} frames the nodes sent "
                           f"({sent - recorded} missing)", RuntimeWarning, stacklevel=2)
@@ -504,8 +504,9 @@ class _Writer:
         self.harness = rig.harness
         self.frames = 0
         self.frames_by_bus: dict[str, int] = {}
-        self.unknown_frames = 0
-        self.decode_errors: list[str] = []
+        self.unknown_frames = 0  # IDs the harness does not have
+        self.bad_frames = 0  # harness IDs whose data does not decode (wrong length, …)
+        self.decode_errors: list[str] = []  # the first 1000 of those, named
         self._written_seq = -1  # last batch written
         p = rig.params
         meta = {
@@ -539,8 +540,15 @@ class _Writer:
         self._last_t_ns: dict[str, int] = {}
 
     def counts(self) -> dict[str, Any]:
-        return {"frames_recorded": self.frames, "unknown_frames": self.unknown_frames,
-                "decode_errors": list(self.decode_errors[:20]), "frames_by_bus": dict(self.frames_by_bus)}
+        return {"frames_recorded": self.frames, "run_frames": self.run_frames, "unknown_frames": self.unknown_frames,
+                "bad_frames": self.bad_frames, "decode_errors": list(self.decode_errors[:20]),
+                "frames_by_bus": dict(self.frames_by_bus)}
+
+    @property
+    def run_frames(self) -> int:
+        """Frames recorded that a node of the run can have sent: every frame that decodes.
+        (Frames from elsewhere on the bus are recorded too, but do not make up for lost ones.)"""
+        return self.frames - self.unknown_frames - self.bad_frames
 
     def stop(self) -> None:
         self._mcap.stop()
@@ -614,6 +622,7 @@ class _Writer:
         try:
             dec = self._decoder.decode(bus, can_id, data)
         except FrameError as exc:
+            self.bad_frames += 1
             if len(self.decode_errors) < 1000:
                 self.decode_errors.append(f"{bus} 0x{can_id:03X}: {exc}")
             return t_ns
@@ -638,6 +647,7 @@ class _Writer:
             text = "unexpected length"
         except FrameError as exc:
             text = str(exc)
+        self.bad_frames += 1
         if len(self.decode_errors) < 1000:
             self.decode_errors.append(f"{bus} 0x{can_id:03X}: {text}")
 
@@ -689,14 +699,14 @@ class _Writer:
     def _write_result(self, status: str, reason: str, run: Mapping[str, Any] | None,
                       summary: Mapping[str, Any] | None = None) -> None:
         result = {"status": status, "frames_recorded": str(self.frames),
-                  "unknown_frames": str(self.unknown_frames), "decode_errors": str(len(self.decode_errors)),
+                  "unknown_frames": str(self.unknown_frames), "decode_errors": str(self.bad_frames),
                   "frames_by_bus": json.dumps(self.frames_by_bus, sort_keys=True)}
         if reason:
             result["reason"] = reason
         if run is not None:
             sent = sum(int(v) for v in run["frames"].values())
             result["frames_sent"] = str(sent)
-            result["frames_missing"] = str(max(0, sent - self.frames))
+            result["frames_missing"] = str(max(0, sent - self.run_frames))
             result["transport"] = str(run["transport"])
         for k, v in (summary or {}).items():
             if not isinstance(v, dict | list):

@@ -47,6 +47,8 @@ from protocols.wires import FD_LENGTHS
 # call (~15 µs here instead of ~2 µs); the kernel holds the rest for the next call
 _RECV_BYTES = 1 << 16
 _MAX_PENDING_BYTES = 1 << 16  # a line from the hub is < 300 bytes; more means a broken stream
+#: How long closing a connection waits for the hub to close its end (it does on reading EOF).
+_CLOSE_WAIT_S = 2.0
 
 
 class HubBus(can.BusABC):
@@ -384,6 +386,28 @@ class HubBus(can.BusABC):
         return self._sock.fileno()
 
     def shutdown(self) -> None:
-        """Close the connection to the hub."""
+        """Close the connection to the hub, after the hub has read everything sent.
+
+        Closing a TCP socket that still holds unread frames from the hub makes the kernel
+        send a reset, and a reset can make the hub lose the last lines it had not read yet
+        (a node's final heartbeat, sent just before its process exits). So: half-close,
+        read and drop what still comes until the hub closes its end (at most
+        ``_CLOSE_WAIT_S``), then close.
+        """
         super().shutdown()
-        self._sock.close()
+        sock = self._sock
+        try:
+            sock.shutdown(socket.SHUT_WR)
+            deadline = time.monotonic() + _CLOSE_WAIT_S
+            while (left := deadline - time.monotonic()) > 0:
+                readable, _, _ = select.select([sock], [], [], left)
+                if not readable:
+                    break
+                try:
+                    if not sock.recv(_RECV_BYTES):
+                        break  # the hub closed its end: it has read all we sent
+                except (BlockingIOError, InterruptedError):
+                    continue
+        except (OSError, ValueError):  # already reset or closed: nothing left to deliver
+            pass
+        sock.close()

@@ -6,16 +6,24 @@ import threading
 import time
 import warnings
 from collections.abc import Callable, Mapping
-from typing import TYPE_CHECKING
 
 import can
 
 from bridge.transports.busmap import BusMap
-from protocols.wires import Harness
+from protocols.frames import EventCodec, StreamCodec
+from protocols.wires import Harness, StreamWire
 
-if TYPE_CHECKING:
-    pass
 
+def frame_shapes(harness: Harness) -> frozenset[tuple[int, bool, int]]:
+    """(ID, extended, data length) of every frame ``harness`` defines (stream frames at their
+    DLC length, event frames at theirs)."""
+    out: set[tuple[int, bool, int]] = set()
+    for item in harness.items():
+        if isinstance(item, StreamWire):
+            out.add((item.can_id, item.extended, StreamCodec(item).dlc))
+        else:
+            out.add((item.can_id, False, EventCodec(item).dlc))
+    return frozenset(out)
 
 
 # --- multi-process runs: a listener in the orchestrator ---------------------------------------
@@ -28,6 +36,11 @@ class FrameListener:
     thread per physical bus, and calls ``on_frame(bus_name, msg, True)`` (serialised by a
     lock) with the logical bus the frame's ID belongs to. Start it before the nodes, call
     :meth:`finish` with the number of frames the nodes reported sending.
+
+    Every frame heard goes to ``on_frame``, but only a frame the harness defines (its ID, ID
+    format and length) counts towards the nodes' frames: a frame someone else put on the bus
+    (``cansend``, another tool) is counted in :attr:`foreign` instead, so it can neither end
+    the wait early nor hide a frame of the run that went missing.
     """
 
     def __init__(self, busmap: BusMap, harness: Harness, on_frame: Callable[[str, can.Message, bool], None], *,
@@ -37,7 +50,8 @@ class FrameListener:
         self.on_frame = on_frame
         self.idle_timeout_s = idle_timeout_s
         self.clock = clock
-        self.received = 0
+        self.received = 0  # frames of the harness's shape
+        self.foreign = 0  # other frames heard on the run's buses
         self._lock = threading.Lock()
         self._stop = threading.Event()
         self._done = threading.Event()
@@ -54,13 +68,15 @@ class FrameListener:
             entry = physical.setdefault(id(bus), (bus, {}, name))
             for item in self.harness.on_bus(name):
                 entry[1][item.can_id] = name
+        shapes = frame_shapes(self.harness)
         for bus, by_id, default in physical.values():
-            t = threading.Thread(target=self._receive, args=(bus, by_id, default), daemon=True,
+            t = threading.Thread(target=self._receive, args=(bus, by_id, default, shapes), daemon=True,
                                  name=f"listener {default}")
             t.start()
             self._threads.append(t)
 
-    def _receive(self, bus: can.BusABC, by_id: Mapping[int, str], default: str) -> None:
+    def _receive(self, bus: can.BusABC, by_id: Mapping[int, str], default: str,
+                 shapes: frozenset[tuple[int, bool, int]]) -> None:
         while not self._stop.is_set():
             try:
                 msg = bus.recv(0.05)
@@ -71,7 +87,11 @@ class FrameListener:
                 continue
             with self._lock:
                 self.on_frame(by_id.get(msg.arbitration_id, default), msg, True)
-                self.received += 1
+                if (msg.arbitration_id, msg.is_extended_id, len(msg.data)) in shapes and not (
+                        msg.is_error_frame or msg.is_remote_frame):
+                    self.received += 1
+                else:
+                    self.foreign += 1
                 self._last_rx = self.clock()
                 if self._target is not None and self.received >= self._target:
                     self._done.set()
