@@ -302,8 +302,9 @@ def test_listener_hears_every_frame_of_other_processes_buses() -> None:
     try:
         force, control = rig.harness.wire("force"), rig.harness.event("control")
         for _ in range(50):
-            senders["sensor"].send(can.Message(arbitration_id=force.can_id, data=bytes(64), is_fd=True))
-            senders["control"].send(can.Message(arbitration_id=control.can_id, data=bytes(8)))
+            senders["sensor"].send(can.Message(arbitration_id=force.can_id, is_extended_id=False, data=bytes(64),
+                                                 is_fd=True))
+            senders["control"].send(can.Message(arbitration_id=control.can_id, is_extended_id=False, data=bytes(8)))
         assert lst.finish(100) == 0
     finally:
         for b in senders.values():
