@@ -2,6 +2,7 @@
 
     python benchmarks/rig_profile.py                         # bus-free link, the 12.2 s linear groove
     python benchmarks/rig_profile.py --transport virtual --duration 4
+    python benchmarks/rig_profile.py --kernels numpy                # the devices' numpy path
 
 Wraps the hot methods with ``time.perf_counter`` (about 1 µs of overhead per wrapped call, so
 the total is ~10 % above an unwrapped run) and prints, per method, seconds, calls, µs per call
@@ -31,15 +32,19 @@ import firmware_sim.pmac as pmac
 from bridge.experiments import experiment_rig
 from bridge.run import run_rig
 from bridge.transport import Transport
+from firmware_sim import kernels
 
 HOT: tuple[tuple[Any, str, str], ...] = (
     (machine.Machine, "advance", "machine"),
     (machine.Machine, "_new_anchors", "  machine: slide anchors (servo changes)"),
     (machine.Machine, "_mean_force", "    revolution-mean force"),
+    (machine.Machine, "_pass_times", "  machine: tooth-pass instants"),
+    (machine.Machine, "_chunk_compiled", "  machine: compiled chunk (kernel + outputs, logs)"),
     (machine.Machine, "_ticks", "  machine: force waveform + load cell"),
     (machine.Machine, "_loadcell", "    load cell"),
     (machine.Machine, "_passes", "  machine: tooth passes (groove stamps)"),
     (cutting.CoupledCut, "lookup", "  machine: coupled-cut lookup"),
+    (machine.Machine, "_stamp_one", "    groove stamp"),
     (pmac.Pmac, "advance", "pmac"),
     (pmac.Pmac, "_tick", "  pmac: motion-program loop body"),
     (daq.Daq, "advance", "daq"),
@@ -78,7 +83,11 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--transport", choices=["direct", "virtual"], default="direct")
     ap.add_argument("--duration", type=float, default=12.3, help="simulated seconds (default: the whole program)")
+    ap.add_argument("--kernels", choices=["numba", "numpy"], default=None,
+                    help="the devices' path (default: compiled if numba is installed)")
     args = ap.parse_args()
+    if args.kernels:
+        kernels.select(args.kernels)
     transport = Transport(args.transport)
     run_rig(experiment_rig("linear-groove", compensation="deflection", duration_s=0.3), transport)  # warm-up
     acc: dict[str, float] = defaultdict(float)
@@ -86,13 +95,15 @@ def main() -> int:
     restore = instrument(acc, calls)
     try:
         rig = experiment_rig("linear-groove", compensation="deflection", duration_s=args.duration)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         out = run_rig(rig, transport)
-        wall = time.perf_counter() - t0
+        wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     finally:
         restore()
-    print(f"{args.transport}: {out.sim_time_s:.2f} simulated s in {wall:.2f} s wall "
-          f"({out.sim_time_s / wall:.2f}x real time, instrumented)")
+    print(f"{args.transport}, kernels {'numba' if kernels.compiled() else 'numpy'}: "
+          f"{out.sim_time_s:.2f} simulated s in {wall:.2f} s wall "
+          f"({out.sim_time_s / wall:.2f}x real time, {cpu / out.sim_time_s:.3f} CPU s per simulated s, "
+          "instrumented)")
     print(f"{'':44s} {'s':>7s} {'calls':>8s} {'us/call':>8s} {'share':>6s}")
     for _, _, label in HOT:
         if calls[label]:

@@ -475,7 +475,7 @@ class WaveformTable:
         i0, w = self._rows(du)
         self.uniform = (self.shape[i0] * (1 - w)[:, None, None] + self.shape[i0 + 1] * w[:, None, None])
         self.uniform_flat = self.uniform.reshape(-1, 3)
-        self._uniform_last = du.size - 1
+        self.uniform_last = du.size - 1
 
     def _rows(self, depth_um: ArrayF) -> tuple[npt.NDArray[np.intp], ArrayF]:
         fi = np.sqrt(np.clip(depth_um, 0.0, self.max_depth_um)) / self.sqrt_step
@@ -493,13 +493,13 @@ class WaveformTable:
 
     def lookup_nearest(self, depth_um: ArrayF, angle_rad: ArrayF) -> ArrayF:
         """Shape (…, 3) from the uniform rows: nearest 0.5 µm depth row, nearest angle."""
-        row = np.minimum(np.maximum(depth_um * (1.0 / self.uniform_step_um) + 0.5, 0.0), self._uniform_last)
+        row = np.minimum(np.maximum(depth_um * (1.0 / self.uniform_step_um) + 0.5, 0.0), self.uniform_last)
         ia = (angle_rad * (self.n_angle / (2 * np.pi)) + 0.5).astype(np.intp) % self.n_angle
         return self.uniform_flat.take(row.astype(np.intp) * self.n_angle + ia, axis=0)
 
     def lookup_index(self, depth_um: ArrayF, angle_index: npt.NDArray[np.intp]) -> ArrayF:
         """:meth:`lookup_nearest` with the angle already as a table index (0 … n_angle−1)."""
-        row = np.minimum(np.maximum(depth_um * (1.0 / self.uniform_step_um) + 0.5, 0.0), self._uniform_last)
+        row = np.minimum(np.maximum(depth_um * (1.0 / self.uniform_step_um) + 0.5, 0.0), self.uniform_last)
         k = row.astype(np.intp)
         k *= self.n_angle
         k += angle_index

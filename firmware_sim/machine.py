@@ -36,6 +36,7 @@ Physics (per call of :meth:`Machine.advance`, vectorised over the call)
 
 from __future__ import annotations
 
+import bisect
 import functools
 import math
 from collections.abc import Callable
@@ -44,6 +45,7 @@ from typing import Any, ClassVar
 import numpy as np
 import numpy.typing as npt
 
+from firmware_sim import kernels
 from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Param, ParamError, Params
 from firmware_sim.cutting import (
     CoupledCut,
@@ -102,6 +104,8 @@ class Machine(Device):
     """Nanoform 600 DTM with Westwind spindle, 0.8 mm ball end mill and Kistler load cell."""
 
     name: ClassVar[str] = "machine"
+    noise: NormalStream  # load-cell noise and drift: seed_load_cell
+    drift_v_per_s: ArrayF
     PARAMS: ClassVar[tuple[Param, ...]] = (
         Param("machine.seed", 1, "", 0, 2**63 - 1, "seed of all noise (load cell, drift, workpiece form)",
               source="modelling choice"),
@@ -261,7 +265,7 @@ class Machine(Device):
             ToolGeometry(self.radius_um, tilt, p.f("tool.tilt_azimuth_deg"), p.f("tool.wear_land_um")),
             self.material, reference_chip_um=self.h_ref_um)
         self._wave_mean: list[list[float]] = self.wave.mean.tolist()
-        self.flute_phase_index = np.arange(self.flutes) * (self.wave.n_angle / self.flutes)
+        self.flute_phase_index = np.arange(self.flutes, dtype=np.float64) * (self.wave.n_angle / self.flutes)
         d_fine = np.linspace(0.0, self.wave.max_depth_um, 2001)
         share = chip_share(d_fine, self.h_ref_um, radius_um=self.radius_um,
                            wear_land_um=p.f("tool.wear_land_um"), material=self.material)
@@ -275,6 +279,8 @@ class Machine(Device):
         t0 = p.f("process.dropout_start_s")
         self.dropout_ns = (round(t0 * 1e9), round((t0 + p.f("process.dropout_duration_s")) * 1e9))
         self.noise_rms_v = p.f("loadcell.noise_rms_v")
+        # the compiled chunk (firmware_sim.kernels) covers the default slide model (p > 0)
+        self.use_kernel = kernels.compiled() and self.p_positive
 
     @staticmethod
     def _loadcell_tf(fn_hz: float, zeta: float, tau_s: float, dt_s: float) -> tuple[ArrayF, ArrayF]:
@@ -574,6 +580,9 @@ class Machine(Device):
         k0, k1 = self.next_tick, -(-t1 // self.tick_ns)
         j0, j1 = self.next_enc, -(-t1 // self.enc_period_ns)
         pass_t = self._pass_times(t1)
+        if self.use_kernel:
+            self._chunk_compiled(segs, k0, k1, j0, j1, pass_t, outputs)
+            return
         m_first = self.next_pass
         nt, ne, npass = k1 - k0, j1 - j0, len(pass_t)
         nc = nt + npass  # instants where the tool cuts: ticks, then passes
@@ -612,13 +621,54 @@ class Machine(Device):
             if nt:
                 self._ticks(all_t[:nt], k0, zc[:nt], d_nom[:nt], sol[:nt], outputs)
             if npass:
-                chips = np.array([s[6] for s in segs])[0 if seg is None else seg[nt:nc]]
+                chips = np.array([s[6] for s in segs])[np.zeros(npass, dtype=np.intp) if seg is None else seg[nt:nc]]
                 self._passes(all_t[nt:nc], m_first, pos_um[nt:nc], sol[nt:nc], chips.reshape(npass, -1))
         if ne:
             enc_um = pos_um[nc:]
             outputs.emit("encoder", np.rint(enc_um * (1.0 / self.um_per_count)))
             self._raw["slide_t"].append(all_t[nc:])
             self._raw["slide_um"].append(enc_um)
+
+    def _chunk_compiled(self, segs: list[Segment], k0: int, k1: int, j0: int, j1: int, pass_t: list[int],
+                        outputs: Outputs) -> None:
+        """:meth:`_chunk` after the hold intervals, in one call of :func:`firmware_sim.kernels.machine_chunk`
+        (the same arithmetic as the numpy path, bit for bit); the tooth passes stay in :meth:`_passes`."""
+        nt, ne, npass = k1 - k0, j1 - j0, len(pass_t)
+        nc = nt + npass
+        first = (-k0) % self.oversample
+        n_out = len(range(first, nt, self.oversample))
+        noise = self.noise.take((n_out, 3)) if n_out and self.noise_rms_v > 0 else _NO_NOISE
+        seg_i = np.array([(s[0], *s[5][0], *s[5][1]) for s in segs], dtype=np.int64)
+        seg_f = np.array([(*s[1].tolist(), *s[2].tolist(), *s[3].tolist(), *s[5][2]) for s in segs])
+        wv, cut = self.wave, self.cut
+        (bxy, axy), (bz, az) = self.lc_filters
+        all_t, pos, d_nom, sol, force, turns, volts, counts, sat = kernels.machine_chunk(
+            k0, k1, self.tick_ns, np.array(pass_t, dtype=np.int64) if npass else _NO_PASSES, j0, j1,
+            self.enc_period_ns, seg_i, seg_f, self.flutes, self.neg_p, self.inv_p,
+            self.x_grid_um, self.surface_um, self.x0_um, self.grid_um, READ_OFFSET_UM,
+            cut.grid_um, cut.grid_index, cut.last, cut.store,
+            self.spin_anchor_rad, self.omega_rad_per_s, self.spin_anchor_ns, wv.n_angle / (2 * np.pi),
+            self.flute_phase_index, wv.n_angle, wv.uniform_flat, 1.0 / wv.uniform_step_um, float(wv.uniform_last),
+            bxy, axy, self.lc_state[0], bz, az, self.lc_state[1], self.oversample, self.volts_per_n,
+            self.drift_v_per_s, self.dropout_ns[0], self.dropout_ns[1], noise, self.noise_rms_v,
+            1.0 / self.um_per_count)
+        m_first = self.next_pass
+        self.next_tick, self.next_enc, self.next_pass = k1, j1, m_first + npass
+        if nt:
+            tick_t = all_t[:nt]
+            if n_out:
+                if sat:
+                    count_load_cell_saturation(self, tick_t[first::self.oversample], volts, outputs)
+                outputs.emit("force", volts)
+            self._log_ticks(tick_t, k0, force, pos[:nt, 2], d_nom[:nt], turns)
+        if npass:
+            starts = [s[0] for s in segs]
+            chips = np.array([segs[_segment_of(starts, t)][6] for t in pass_t])
+            self._passes(all_t[nt:nc], m_first, pos[nt:nc], sol[nt:nc], chips)
+        if ne:
+            outputs.emit("encoder", counts)
+            self._raw["slide_t"].append(all_t[nc:])
+            self._raw["slide_um"].append(pos[nc:])
 
     def _ticks(self, tick_t: npt.NDArray[np.int64], k0: int, z_um: ArrayF, d_nom: ArrayF, sol: ArrayF,
                outputs: Outputs) -> None:
@@ -631,6 +681,11 @@ class Machine(Device):
         shape = wv.lookup_index(sol[:, :, 2], ia)
         force = (sol[:, :, 1, None] * shape).sum(axis=1)  # (n, 3) N on the tool
         self._loadcell(tick_t, k0, force, outputs)
+        self._log_ticks(tick_t, k0, force, z_um, d_nom, np.asarray(turns, dtype=np.float64))
+
+    def _log_ticks(self, tick_t: npt.NDArray[np.int64], k0: int, force: ArrayF, z_um: ArrayF, d_nom: ArrayF,
+                   turns: ArrayF) -> None:
+        """Process log of the ticks (every ``log_step``-th): time, force on the tool, slide z, depth, angle."""
         raw = self._raw
         if self.log_step == 1:  # every tick (the default): no slicing
             raw["tick_t"].append(tick_t)
@@ -772,13 +827,18 @@ def emit_load_cell(dev: Any, tick_t: npt.NDArray[np.int64], k0: int, force_n: Ar
     if dev.noise_rms_v > 0:
         volts += dev.noise.take(volts.shape) * dev.noise_rms_v
     if np.abs(volts).max() > 10.0:
-        sat = np.abs(volts) > 10.0
-        dev.saturated += sat.sum(axis=0)
-        if not dev._sat_noted:
-            dev._sat_noted = True
-            outputs.note(int(out_t[np.nonzero(sat.any(axis=1))[0][0]]),
-                         f"{dev.name}: load-cell output beyond ±10 V (the converter will clip)")
+        count_load_cell_saturation(dev, out_t, volts, outputs)
     outputs.emit("force", volts)
+
+
+def count_load_cell_saturation(dev: Any, out_t: npt.NDArray[np.int64], volts: ArrayF, outputs: Outputs) -> None:
+    """Count the load-cell samples beyond ±10 V per axis (``dev.saturated``); note the first once."""
+    sat = np.abs(volts) > 10.0
+    dev.saturated += sat.sum(axis=0)
+    if not dev._sat_noted:
+        dev._sat_noted = True
+        outputs.note(int(out_t[np.nonzero(sat.any(axis=1))[0][0]]),
+                     f"{dev.name}: load-cell output beyond ±10 V (the converter will clip)")
 
 
 def _lfilter_public(b: ArrayF, a: ArrayF, x: ArrayF, zi: ArrayF) -> tuple[ArrayF, ArrayF]:
@@ -820,6 +880,15 @@ _pick_lfilter_once = functools.cache(_pick_lfilter)  # chosen at the first filte
 
 def _lfilter(b: ArrayF, a: ArrayF, x: ArrayF, zi: ArrayF) -> tuple[ArrayF, ArrayF]:
     return _pick_lfilter_once()(b, a, x, zi)
+
+def _segment_of(starts: list[int], t_ns: int) -> int:
+    """Index of the hold interval holding ``t_ns``: the last start <= t (numpy's
+    ``searchsorted(…, "right") − 1``, −1 wrapping to the last as numpy's indexing does)."""
+    return (bisect.bisect_right(starts, t_ns) - 1) % len(starts)
+
+
+_NO_NOISE = np.zeros((0, 3))
+_NO_PASSES = np.zeros(0, dtype=np.int64)
 
 #: Columns of Machine._pass_rows, in order.
 _PASS_KEYS = (

@@ -1,0 +1,308 @@
+"""Compiled per-block kernels of the emulated devices, with the numpy code as the reference.
+
+The devices run one block of work per servo period (~1.3 ms of simulated time: 53 physics
+ticks of the machine, 13 samples of the DAQ). On blocks that short numpy's per-call cost
+(~1–2 µs a call, dozens of calls a block) dominates the arithmetic. The kernels here do a
+block's per-sample loops in one compiled call (numba, ``cache=True``), **with the same IEEE
+operations in the same order as the numpy path** of each device, so both give bit-identical
+results: the numpy path stays the reference, and is what runs where numba is not installed
+or not wanted. ``tests/test_kernels.py`` checks the equality on whole runs.
+
+Which path (environment variable ``HILBRIDGE_KERNELS``, read once at import):
+
+* ``auto`` (default) — compiled if numba imports, else numpy;
+* ``numba`` — compiled (said on stderr, and numpy used, if numba is missing);
+* ``numpy`` — the numpy reference path.
+
+Rules the kernels keep so that they match numpy to the bit:
+
+* no fused multiply-add and no reassociation (numba's default: ``fastmath`` off);
+* sums in numpy's order (a reduction over a short, non-innermost axis adds the elements
+  one after the other to +0.0, so that −0.0 + −0.0 gives +0.0 as in numpy);
+* ``np.interp`` as numpy computes it (the bracketing interval, the slope
+  ``(f[j+1] − f[j])/(x[j+1] − x[j])``, then ``slope·(x − x[j]) + f[j]``);
+* ``np.maximum``/``np.minimum`` with numpy's NaN and signed-zero rule (``a`` wins ties);
+* scipy's ``lfilter`` (direct form II transposed) update order;
+* float → int conversions truncate (``astype``), integer ``%`` is floor-modulo.
+
+Compilation: numba caches the machine code next to this file (``__pycache__``), or in
+``NUMBA_CACHE_DIR``; a cache miss (first run, another CPU model) costs a few seconds of
+compilation in each process that uses a kernel, at its first block.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections.abc import Callable
+from typing import Any, TypeVar, cast
+
+import numpy as np
+import numpy.typing as npt
+
+ArrayF = npt.NDArray[np.float64]
+ArrayI = npt.NDArray[np.int64]
+F = TypeVar("F", bound=Callable[..., Any])
+
+#: The values ``HILBRIDGE_KERNELS`` may take.
+BACKENDS = ("auto", "numba", "numpy")
+
+
+def _numba_wanted() -> bool:
+    """Whether to compile, from ``HILBRIDGE_KERNELS``; a bad value or a missing numba is said in
+    one line on stderr (the results do not depend on the path, only the speed)."""
+    want = os.environ.get("HILBRIDGE_KERNELS", "auto").strip().lower() or "auto"
+    if want not in BACKENDS:
+        sys.stderr.write(f"hilbridge: HILBRIDGE_KERNELS={want!r} is not one of {', '.join(BACKENDS)}; using auto\n")
+        want = "auto"
+    if want == "numpy":
+        return False
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        if want == "numba":
+            sys.stderr.write("hilbridge: HILBRIDGE_KERNELS=numba but numba is not installed "
+                             "(pip install numba); using the numpy path\n")
+        return False
+    return True
+
+
+#: True when the kernels below are compiled (numba imported and wanted).
+AVAILABLE = _numba_wanted()
+_active = ["numba" if AVAILABLE else "numpy"]
+
+if AVAILABLE:
+    import numba
+
+    def _compiled(fn: F) -> F:
+        return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
+else:
+
+    def _compiled(fn: F) -> F:
+        return fn
+
+
+def compiled() -> bool:
+    """True when devices built from now on use the compiled kernels."""
+    return _active[0] == "numba"
+
+
+def select(backend: str) -> None:
+    """Choose the path of devices built from now on: ``"numba"`` or ``"numpy"`` (benchmarks and
+    tests compare the two in one process; a run takes ``HILBRIDGE_KERNELS``)."""
+    if backend not in ("numba", "numpy"):
+        raise ValueError(f"kernels.select: {backend!r} is not 'numba' or 'numpy'")
+    if backend == "numba" and not AVAILABLE:
+        raise RuntimeError("kernels.select('numba'): numba is not installed or HILBRIDGE_KERNELS=numpy")
+    _active[0] = backend
+
+
+# --------------------------------------------------------------------------------------
+# scalar helpers, numpy's semantics
+
+
+@_compiled
+def _max(a: float, b: float) -> float:
+    """``np.maximum(a, b)``: NaN propagates, ``a`` on ties (so −0.0 vs 0.0 gives ``a``)."""
+    return a if (a >= b or a != a) else b
+
+
+@_compiled
+def _min(a: float, b: float) -> float:
+    """``np.minimum(a, b)``."""
+    return a if (a <= b or a != a) else b
+
+
+@_compiled
+def _interval(xp: ArrayF, x: float, guess: int) -> int:
+    """``j`` with ``xp[j] <= x < xp[j+1]`` (−1 below, ``n`` above, ``n − 1`` at the last
+    point): numpy's ``binary_search_with_guess``; ``guess`` only speeds the search."""
+    n = xp.shape[0]
+    if x < xp[0]:
+        return -1
+    if x > xp[n - 1]:
+        return n
+    if x == xp[n - 1]:
+        return n - 1
+    j = min(max(guess, 0), n - 2)
+    if xp[j] <= x < xp[j + 1]:
+        return j
+    lo, hi = 0, n - 1  # xp[lo] <= x < xp[hi]
+    while hi - lo > 1:
+        mid = (lo + hi) >> 1
+        if xp[mid] <= x:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+@_compiled
+def _interp(x: float, xp: ArrayF, fp: ArrayF, left: float, right: float, guess: int) -> float:
+    """``np.interp(x, xp, fp, left, right)`` for one x, the same operations."""
+    if x != x:
+        return x
+    n = xp.shape[0]
+    j = _interval(xp, x, guess)
+    if j == -1:
+        return left
+    if j == n:
+        return right
+    if j == n - 1:
+        return fp[j]
+    if xp[j] == x:
+        return fp[j]
+    slope = (fp[j + 1] - fp[j]) / (xp[j + 1] - xp[j])
+    r = slope * (x - xp[j]) + fp[j]
+    if r != r:
+        r = slope * (x - xp[j + 1]) + fp[j + 1]
+        if r != r and fp[j] == fp[j + 1]:
+            r = fp[j]
+    return r
+
+
+@_compiled
+def _df2t_step(b: ArrayF, a: ArrayF, z: ArrayF, c: int, x: float) -> float:
+    """One sample of scipy's ``lfilter`` (direct form II transposed, ``a[0] = 1``) on
+    channel ``c`` of the state ``z`` (shape (len(b) − 1, channels)), updated in place."""
+    nb = b.shape[0]
+    y = z[0, c] + b[0] * x
+    for i in range(nb - 2):
+        z[i, c] = z[i + 1, c] + x * b[i + 1] - y * a[i + 1]
+    z[nb - 2, c] = x * b[nb - 1] - y * a[nb - 1]
+    return y
+
+
+# --------------------------------------------------------------------------------------
+# the machine (firmware_sim.machine.Machine._chunk)
+
+
+@_compiled
+def machine_chunk(
+    k0: int, k1: int, tick_ns: int, pass_t: ArrayI, j0: int, j1: int, enc_ns: int,
+    seg_i: ArrayI, seg_f: ArrayF, flutes: int,
+    neg_p: ArrayF, inv_p: ArrayF,
+    x_grid: ArrayF, surface: ArrayF, x0_um: float, grid_um: float, read_offset_um: float,
+    cut_grid: ArrayF, cut_index: ArrayF, cut_last: float, store: ArrayF,
+    spin_rad: float, omega: float, spin_ns: int, turn_scale: float, phase_index: ArrayF, n_angle: int,
+    uniform_flat: ArrayF, uniform_inv_step: float, uniform_last: float,
+    bxy: ArrayF, axy: ArrayF, zxy: ArrayF, bz: ArrayF, az: ArrayF, zz: ArrayF,
+    oversample: int, volts_per_n: float, drift: ArrayF, drop_lo: int, drop_hi: int,
+    noise: ArrayF, noise_rms: float, counts_per_um: float,
+) -> tuple[ArrayI, ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, bool]:
+    """One chunk of the machine: slides, cut, force waveform, load cell, encoder.
+
+    The instants are the ticks ``k0 … k1−1`` (× ``tick_ns``), the tooth passes ``pass_t``
+    and the encoder samples ``j0 … j1−1`` (× ``enc_ns``), in that order. ``seg_i`` rows are
+    the hold intervals ``[start ns, low columns (N), high columns (N)]``, ``seg_f`` rows
+    ``[x (3), v (3), a (3), chip weights (N)]``. Load-cell states ``zxy``, ``zz`` are
+    updated in place. Returns ``(all_t, pos_um, d_nom, sol, force_n, turns, volts,
+    counts, saturated)``: ``pos_um`` (n, 3) for every instant, ``d_nom`` and ``sol``
+    (n_cut, N, 3) for ticks and passes, ``force_n`` and ``turns`` per tick, ``volts``
+    (n_out, 3) at every ``oversample``-th tick, ``counts`` (n_enc, 3), and whether any
+    volt is beyond ±10 V. The arithmetic is that of the numpy path, step for step.
+    """
+    nt = max(k1 - k0, 0)
+    npass = pass_t.shape[0]
+    ne = max(j1 - j0, 0)
+    nc = nt + npass
+    n = nc + ne
+    all_t = np.empty(n, dtype=np.int64)
+    for i in range(nt):
+        all_t[i] = (k0 + i) * tick_ns
+    for i in range(npass):
+        all_t[nt + i] = pass_t[i]
+    for i in range(ne):
+        all_t[nc + i] = (j0 + i) * enc_ns
+    # slide positions (µm): exact ZOH from each instant's hold interval
+    n_seg = seg_i.shape[0]
+    seg = np.empty(n, dtype=np.int64)
+    pos = np.empty((n, 3))
+    for i in range(n):
+        t = all_t[i]
+        s = n_seg - 1  # searchsorted(start, t, "right") − 1
+        while s > 0 and seg_i[s, 0] > t:
+            s -= 1
+        if seg_i[s, 0] > t:
+            s = n_seg - 1  # (numpy's index −1)
+        seg[i] = s
+        h = (t - seg_i[s, 0]) * 1e-9
+        for c in range(3):
+            e1 = math.expm1(h * neg_p[c]) * (-inv_p[c])
+            e2 = (h - e1) * inv_p[c]
+            pos[i, c] = (seg_f[s, c] + seg_f[s, 3 + c] * e1 + seg_f[s, 6 + c] * e2) * 1e6
+    # nominal depth under the tool, and the coupled cut (interpolated in depth and chip)
+    d_nom = np.empty(nc)
+    sol = np.empty((nc, flutes, 3))
+    n_grid = x_grid.shape[0]
+    g_guess = 0
+    for i in range(nc):
+        xb = pos[i, 0] - read_offset_um
+        xf = pos[i, 0] + read_offset_um
+        gb = int((xb - x0_um) / grid_um) if n_grid > 1 and xb == xb and abs(xb - x0_um) < 1e15 else 0
+        gf = int((xf - x0_um) / grid_um) if n_grid > 1 and xf == xf and abs(xf - x0_um) < 1e15 else 0
+        sb = _interp(xb, x_grid, surface, -1e9, -1e9, gb)
+        sf = _interp(xf, x_grid, surface, -1e9, -1e9, gf)
+        dn = _max(sb, sf) - pos[i, 2]
+        d_nom[i] = dn
+        fi = _min(_interp(dn, cut_grid, cut_index, cut_index[0], cut_index[cut_index.shape[0] - 1], g_guess),
+                  cut_last)
+        i0 = int(fi)
+        g_guess = i0
+        wd = fi - i0
+        s = seg[i]
+        for j in range(flutes):
+            lo = seg_i[s, 1 + j] + i0
+            hi = seg_i[s, 1 + flutes + j] + i0
+            wc = seg_f[s, 9 + j]
+            for q in range(3):
+                a0 = store[lo, q]
+                a0 += (store[lo + 1, q] - a0) * wd
+                b0 = store[hi, q]
+                b0 += (store[hi + 1, q] - b0) * wd
+                a0 += (b0 - a0) * wc
+                sol[i, j, q] = a0
+    # force waveform at the ticks -> load cell (every tick) -> volts (every oversample-th)
+    force = np.empty((nt, 3))
+    turns = np.empty(nt)
+    first = (-k0) % oversample
+    n_out = len(range(first, nt, oversample))
+    volts = np.empty((n_out, 3))
+    saturated = False
+    for i in range(nt):
+        tu = (spin_rad + omega * (all_t[i] - spin_ns) * 1e-9) * turn_scale
+        turns[i] = tu
+        for q in range(3):
+            force[i, q] = 0.0  # numpy's sum starts from +0.0: −0.0 + −0.0 sums to +0.0
+        for j in range(flutes):
+            ia = int(tu - phase_index[j] + 0.5) % n_angle
+            row = _min(_max(sol[i, j, 2] * uniform_inv_step + 0.5, 0.0), uniform_last)
+            k = int(row) * n_angle + ia
+            fp = sol[i, j, 1]
+            for q in range(3):
+                force[i, q] += fp * uniform_flat[k, q]
+        y0 = _df2t_step(bxy, axy, zxy, 0, force[i, 0])
+        y1 = _df2t_step(bxy, axy, zxy, 1, force[i, 1])
+        y2 = _df2t_step(bz, az, zz, 0, force[i, 2])
+        if i >= first and (i - first) % oversample == 0:
+            o = (i - first) // oversample
+            t = all_t[i]
+            tt = t * 1e-9
+            dropped = drop_hi > drop_lo and drop_lo <= t < drop_hi
+            for c in range(3):
+                y = y0 if c == 0 else (y1 if c == 1 else y2)
+                v = y * volts_per_n
+                v += tt * drift[c]
+                if dropped:
+                    v = 0.0
+                if noise_rms > 0:
+                    v += noise[o, c] * noise_rms
+                volts[o, c] = v
+                if abs(v) > 10.0:
+                    saturated = True
+    counts = np.empty((ne, 3))
+    for i in range(ne):
+        for c in range(3):
+            counts[i, c] = np.rint(pos[nc + i, c] * counts_per_um)
+    return all_t, pos, d_nom, sol, force, turns, volts, counts, saturated
