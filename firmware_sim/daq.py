@@ -33,13 +33,20 @@ See docs/daq.md for the choices (cut-off, capture variants, filter rate, delay).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import numpy as np
 import numpy.typing as npt
 
+from firmware_sim import kernels
 from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Param, ParamError
-from firmware_sim.cutting import depth_um_from_force, normal_stiffness_n_per_m
+from firmware_sim.cutting import (
+    FIG2_A_UM_PER_N2,
+    FIG2_B_UM_PER_N,
+    depth_um_from_force,
+    normal_stiffness_n_per_m,
+)
 from firmware_sim.dsp import (
     AdcDac16,
     FirstOrderLowPass,
@@ -197,6 +204,9 @@ class Daq(Device):
         self.delay = p.i("daq.output_delay_samples")
         self._fifo: ArrayF = np.zeros(self.delay)
         self.log_every = p.i("daq.log_every")
+        # the compiled chain (firmware_sim.kernels) covers one normal channel with the "old" capture
+        self.use_kernel = (kernels.compiled() and not self.yz_resultant
+                           and self.capture_kind == CaptureKind.OLD)
 
         # run state
         self.state = DeviceState.READY
@@ -277,44 +287,50 @@ class Daq(Device):
         else:
             t_ns = np.arange(k0, k1, dtype=np.int64) * self.period_ns
         v_in = inputs.sample("force", t_ns)
-        counts, in_sat = self.adc.counts(v_in)
-        force_n = counts * self._in_scale  # (m, 3) in N
-        um_per_n: ArrayF | float
-        if self.yz_resultant:
-            butter, um_per_n = self._yz_resultant(force_n)
-        else:
-            butter, um_per_n = self.butter.process(force_n[:, self.normal_index]), self._um_per_n
-        captured = self.capture.process(np.abs(butter))
-        filtered = self.first_order.process(captured) if self.filter_enabled else captured
         mode = self.mode
-        if mode is Mode.DEFLECTION or mode is Mode.DEPTH:
-            prediction_um = self._predict(filtered, mode, um_per_n)
-            v_out = prediction_um * self.out_volts_per_um
-            volts, out_sat = self.dac.quantize(v_out)
+        um_per_n: ArrayF | float
+        if self.use_kernel:
+            force_n, butter, captured, filtered, pin, in_sat, out_sat = self._chain_compiled(v_in, mode)
+            um_per_n = self._um_per_n
+            if out_sat:  # (the rare path: the same numbers, for the saturation note)
+                prediction_um = self._predict(filtered, mode, um_per_n)
+                v_out = prediction_um * self.out_volts_per_um
         else:
-            volts, out_sat = _ZEROS[:m] if m <= _ZEROS.size else np.zeros(m), False
-        if self.delay:
-            line = np.concatenate((self._fifo, volts))
-            pin = line[:m]
-            self._fifo = line[m:]
-        else:
-            pin = volts
+            counts, in_sat = self.adc.counts(v_in)
+            force_n = counts * self._in_scale  # (m, 3) in N
+            if self.yz_resultant:
+                butter, um_per_n = self._yz_resultant(force_n)
+            else:
+                butter, um_per_n = self.butter.process(force_n[:, self.normal_index]), self._um_per_n
+            captured = self.capture.process(np.abs(butter))
+            filtered = self.first_order.process(captured) if self.filter_enabled else captured
+            if mode is Mode.DEFLECTION or mode is Mode.DEPTH:
+                prediction_um = self._predict(filtered, mode, um_per_n)
+                v_out = prediction_um * self.out_volts_per_um
+                volts, out_sat = self.dac.quantize(v_out)
+            else:
+                volts, out_sat = _ZEROS[:m] if m <= _ZEROS.size else np.zeros(m), False
+            if self.delay:
+                line = np.concatenate((self._fifo, volts))
+                pin = line[:m]
+                self._fifo = line[m:]
+            else:
+                pin = volts
         outputs.emit("daq_out", pin[:, None])
         if in_sat or self._in_sat:
             mask = np.asarray(self.adc.saturated_mask(v_in).any(axis=1))
             self.input_saturated_samples += int(mask.sum())
             self._in_sat = self._edge(
                 k0, mask, self._in_sat, outputs,
-                f"force A/D saturated: |F| >= {10.0 * self.force_n_per_volt:g} N "
-                f"(±10 V at {self.force_n_per_volt:g} N/V)", "force A/D back inside ±10 V")
+                lambda i: f"force A/D saturated: |F| >= {10.0 * self.force_n_per_volt:g} N "
+                          f"(±10 V at {self.force_n_per_volt:g} N/V)", "force A/D back inside ±10 V")
         if out_sat or self._out_sat:
             mask = self.dac.saturated_mask(v_out) if out_sat else np.zeros(m, dtype=bool)
             self.output_saturated_samples += int(mask.sum())
-            i = int(np.argmax(mask))
             self._out_sat = self._edge(
                 k0, mask, self._out_sat, outputs,
-                f"daq_out D/A saturated: prediction {prediction_um[i] if out_sat else 0.0:.2f} um exceeds "
-                f"±{10.0 / self.out_volts_per_um:g} um (±10 V at {self.out_volts_per_um:g} V/um)",
+                lambda i: f"daq_out D/A saturated: prediction {prediction_um[i]:.2f} um exceeds "
+                          f"±{10.0 / self.out_volts_per_um:g} um (±10 V at {self.out_volts_per_um:g} V/um)",
                 "daq_out D/A back inside ±10 V")
         # logs (the model outputs are pure functions of `filtered` and the mode: derived in logs())
         step = self.log_every
@@ -334,6 +350,28 @@ class Daq(Device):
             lg[key].append(arr if sel is None else arr[sel])
         if self.yz_resultant:
             lg["um_per_n"].append(um_per_n if sel is None else um_per_n[sel])  # type: ignore[index]
+
+    def _chain_compiled(self, v_in: ArrayF, mode: Mode) -> tuple[ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, bool, bool]:
+        """The chain of one block in one call of :func:`firmware_sim.kernels.daq_block` (the same
+        arithmetic as the numpy path, bit for bit): (force N, Butterworth, captured, filtered,
+        D/A pin volts, input saturated, output saturated); the blocks' states move on."""
+        bw, fo, cap = self.butter, self.first_order, self.capture
+        assert isinstance(cap, PeakHold)  # use_kernel is set for the "old" capture only
+        bstate, bpend = bw.block_state
+        fstate, fpend = fo.block_state
+        sel = 1 if mode is Mode.DEFLECTION else (2 if mode is Mode.DEPTH else 0)
+        adc, dac = self.adc, self.dac
+        (force_n, butter, captured, filtered, pin, bstate, bpend, fstate, fpend, self._fifo, held, in_sat,
+         out_sat) = kernels.daq_block(
+            v_in, adc.inv_lsb, adc.min_count, adc.max_count, self._in_scale, self.normal_index,
+            bw.chunk_matrix, bstate, bpend, bw.chunk, cap.held, cap.counter, cap.reset_period_samples,
+            self.filter_enabled, fo.chunk_matrix, fstate, fpend, fo.chunk,
+            sel, self._um_per_n, FIG2_A_UM_PER_N2, FIG2_B_UM_PER_N, self.out_volts_per_um,
+            dac.inv_lsb, dac.min_count, dac.max_count, dac.lsb_v, self._fifo)
+        bw.set_block_state(bstate, bpend)
+        fo.set_block_state(fstate, fpend)
+        cap.set_after_block(held, v_in.shape[0])
+        return force_n, butter, captured, filtered, pin, in_sat, out_sat
 
     def _yz_setup(self, p: Any, channels: tuple[str, ...]) -> None:
         """'yz' mode: Butterworth on F_y and F_z, direction smoothed by eq. 7 at the DAQ rate."""
@@ -370,12 +408,13 @@ class Daq(Device):
         return np.zeros_like(filtered_n)
 
     def _edge(self, k0: int, mask: npt.NDArray[np.bool_], was: bool, outputs: Outputs,
-              on_text: str, off_text: str) -> bool:
-        """Note the onset and the end of a saturation episode; returns the state after the block."""
-        if not was and mask.any():
-            outputs.note((k0 + int(np.argmax(mask))) * self.period_ns, "daq: " + on_text)
-        elif was and not mask.all():
-            outputs.note((k0 + int(np.argmin(mask))) * self.period_ns, "daq: " + off_text)
+              on_text: Callable[[int], str], off_text: str) -> bool:
+        """Note every onset (``on_text(i)`` for the block's sample i) and every end of a saturation
+        episode in the block, at its own sample, so the notes do not depend on how time is cut into
+        blocks; returns the state after the block."""
+        edges = np.flatnonzero(mask != np.concatenate(([was], mask[:-1])))
+        for i in edges.tolist():
+            outputs.note((k0 + i) * self.period_ns, "daq: " + (on_text(i) if mask[i] else off_text))
         return bool(mask[-1])
 
     # ------------------------------------------------------------------ logs

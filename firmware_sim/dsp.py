@@ -96,7 +96,9 @@ class SosFilter:
     missing future samples set to zero; they meet exact zeros in ``G_C`` (causality), so
     those outputs are bit-identical to the ones the completed chunk gives later. The
     state advances only at chunk ends. Cost: one small matrix-vector product per chunk
-    touched (~1 µs for C = 10), against ~30 µs per ``sosfilt`` call.
+    touched (~2 µs for C = 10), against ~30 µs per ``sosfilt`` call. The products are
+    summed in a fixed order (:func:`_matvec`, not BLAS), so the compiled DAQ kernel
+    reproduces them exactly.
 
     Parameters
     ----------
@@ -131,6 +133,21 @@ class SosFilter:
         """Zero state (the filter at rest, as before any signal); chunk count restarts."""
         self._state: ArrayF = np.zeros((self.n_state, *self._tail))  # at the last chunk start
         self._pend: ArrayF = np.zeros((0, *self._tail))  # samples of the current chunk so far
+
+    @property
+    def chunk_matrix(self) -> ArrayF:
+        """``G_C``: rows 0 … C−1 the chunk's outputs, then the state at its end, from [state; x]."""
+        return self._g
+
+    @property
+    def block_state(self) -> tuple[ArrayF, ArrayF]:
+        """(state at the current chunk's start, the chunk's samples so far): what a compiled
+        block (:func:`firmware_sim.kernels.daq_block`) continues from."""
+        return self._state, self._pend
+
+    def set_block_state(self, state: ArrayF, pending: ArrayF) -> None:
+        """Continue from the state a compiled block left (the inverse of :attr:`block_state`)."""
+        self._state, self._pend = state, pending
 
     @property
     def zi(self) -> ArrayF:
@@ -168,23 +185,23 @@ class SosFilter:
         g = self._g
         p = self._pend.shape[0]
         if p == 0 and m == c:  # the usual case: one whole aligned chunk
-            r = g @ np.concatenate((self._state, xa))
+            r = _matvec(g, np.concatenate((self._state, xa)))
             self._state = r[c:]
             return r[:c]
         if m == 0:
             return xa.copy()
         if p + m < c:  # still inside the current chunk
             pend = np.concatenate((self._pend, xa))
-            r = g @ np.concatenate((self._state, pend, self._zeros[: c - p - m]))
+            r = _matvec(g, np.concatenate((self._state, pend, self._zeros[: c - p - m])))
             self._pend = pend
             return r[p : p + m]
         parts: list[ArrayF] = []
         i = c - p
-        r = g @ np.concatenate((self._state, self._pend, xa[:i]))
+        r = _matvec(g, np.concatenate((self._state, self._pend, xa[:i])))
         parts.append(r[p:c])
         state = r[c:]
         while m - i >= c:
-            r = g @ np.concatenate((state, xa[i : i + c]))
+            r = _matvec(g, np.concatenate((state, xa[i : i + c])))
             parts.append(r[:c])
             state = r[c:]
             i += c
@@ -192,9 +209,23 @@ class SosFilter:
         self._pend = xa[i:].copy()
         q = m - i
         if q:
-            r = g @ np.concatenate((state, self._pend, self._zeros[: c - q]))
+            r = _matvec(g, np.concatenate((state, self._pend, self._zeros[: c - q])))
             parts.append(r[:q])
         return np.concatenate(parts)
+
+
+def _matvec(g: ArrayF, v: ArrayF) -> ArrayF:
+    """``g @ v`` in a fixed order of operations: each output is numpy's sum of the products
+    ``g[i, j]·v[j]`` (pairwise summation, from +0.0), not a BLAS kernel's, whose order and
+    fused multiply-adds depend on the library build and the CPU.
+
+    :func:`firmware_sim.kernels.daq_block` computes the same sums in the same order, so the
+    compiled DAQ and this path agree to the bit. For blocks of C channels (v of shape (k, C))
+    each output is the plain left-to-right sum.
+    """
+    if v.ndim == 1:
+        return (g * v).sum(axis=1)  # type: ignore[no-any-return]
+    return (g[:, :, None] * v[None, :, :]).sum(axis=1)  # type: ignore[no-any-return]
 
 
 def tau_s_from_alpha(alpha: float, sample_period_s: float) -> float:
@@ -285,6 +316,17 @@ class PeakHold:
     @property
     def held(self) -> float:
         return self._held
+
+    @property
+    def counter(self) -> int:
+        """Samples processed since :meth:`reset` (the reset timer's count)."""
+        return self._n
+
+    def set_after_block(self, held: float, m: int) -> None:
+        """The state after a block of ``m`` samples a compiled block processed, whose last
+        output was ``held``."""
+        self._held = held
+        self._n += m
 
     def process(self, x: npt.ArrayLike) -> ArrayF:
         """Held maximum after each sample of the block (shape (M,))."""
@@ -408,23 +450,23 @@ class AdcDac16:
     def __init__(self, converter: Converter16 | None = None) -> None:
         self.converter = converter or Converter16()
         self.lsb_v = self.converter.volts_per_count
-        self._inv = 1.0 / self.lsb_v
-        self._lo = float(self.converter.min_count)
-        self._hi = float(self.converter.max_count)
+        self.inv_lsb = 1.0 / self.lsb_v
+        self.min_count = float(self.converter.min_count)
+        self.max_count = float(self.converter.max_count)
 
     def counts(self, volts: ArrayF) -> tuple[ArrayF, bool]:
         """Counts (as floats) and whether any sample hit a rail."""
-        raw = np.rint(volts * self._inv)
-        q = np.minimum(raw, self._hi)
-        np.maximum(q, self._lo, out=q)
+        raw = np.rint(volts * self.inv_lsb)
+        q = np.minimum(raw, self.max_count)
+        np.maximum(q, self.min_count, out=q)
         # a rail was hit iff clipping changed a value; comparing the bytes is exact and ~20x
         # faster than (q != raw).any() on a 10-sample block
         return q, q.tobytes() != raw.tobytes()
 
     def saturated_mask(self, volts: ArrayF) -> npt.NDArray[np.bool_]:
         """Which samples would hit a rail."""
-        raw = np.rint(volts * self._inv)
-        return (raw > self._hi) | (raw < self._lo)
+        raw = np.rint(volts * self.inv_lsb)
+        return (raw > self.max_count) | (raw < self.min_count)
 
     def quantize(self, volts: ArrayF) -> tuple[ArrayF, bool]:
         """Volts after the converter and whether any sample saturated."""

@@ -306,3 +306,167 @@ def machine_chunk(
         for c in range(3):
             counts[i, c] = np.rint(pos[nc + i, c] * counts_per_um)
     return all_t, pos, d_nom, sol, force, turns, volts, counts, saturated
+
+
+# --------------------------------------------------------------------------------------
+# the DAQ (firmware_sim.daq.Daq._run with the "old" capture on one normal channel)
+
+
+@_compiled
+def _row_sum(g: ArrayF, i: int, v: ArrayF) -> float:
+    """``(g * v).sum(axis=1)[i]`` as numpy sums a contiguous row: pairwise (eight partial sums
+    over blocks of eight, combined as a tree, the rest added in order; a row shorter than
+    eight from −0.0), then added to the reduction's +0.0."""
+    k = v.shape[0]
+    if k < 8:
+        res = -0.0
+        for j in range(k):
+            res += g[i, j] * v[j]
+        return 0.0 + res
+    r0, r1, r2, r3 = g[i, 0] * v[0], g[i, 1] * v[1], g[i, 2] * v[2], g[i, 3] * v[3]
+    r4, r5, r6, r7 = g[i, 4] * v[4], g[i, 5] * v[5], g[i, 6] * v[6], g[i, 7] * v[7]
+    j = 8
+    while j < k - (k % 8):
+        r0 += g[i, j] * v[j]
+        r1 += g[i, j + 1] * v[j + 1]
+        r2 += g[i, j + 2] * v[j + 2]
+        r3 += g[i, j + 3] * v[j + 3]
+        r4 += g[i, j + 4] * v[j + 4]
+        r5 += g[i, j + 5] * v[j + 5]
+        r6 += g[i, j + 6] * v[j + 6]
+        r7 += g[i, j + 7] * v[j + 7]
+        j += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while j < k:
+        res += g[i, j] * v[j]
+        j += 1
+    return 0.0 + res
+
+
+@_compiled
+def _sos_block(g: ArrayF, state: ArrayF, pend: ArrayF, x: ArrayF, chunk: int) -> tuple[ArrayF, ArrayF, ArrayF]:
+    """:meth:`firmware_sim.dsp.SosFilter.process` for a 1-D block: (y, state, pending samples)
+    after it, from the chunk matrix ``g`` (rows: the chunk's outputs, then the next state)."""
+    m = x.shape[0]
+    ns = state.shape[0]
+    c = chunk
+    st = state.copy()
+    buf = np.zeros(c)
+    p = pend.shape[0]
+    for j in range(p):
+        buf[j] = pend[j]
+    y = np.empty(m)
+    v = np.empty(ns + c)
+    nxt = np.empty(ns)
+    i = 0
+    while i < m:
+        take = min(c - p, m - i)
+        for j in range(ns):
+            v[j] = st[j]
+        for j in range(p):
+            v[ns + j] = buf[j]
+        for j in range(take):
+            v[ns + p + j] = x[i + j]
+        for j in range(p + take, c):
+            v[ns + j] = 0.0  # the chunk's future samples (exact zeros in g meet them)
+        for r in range(take):
+            y[i + r] = _row_sum(g, p + r, v)
+        if p + take == c:  # the chunk is complete: the state moves to its end
+            for r in range(ns):
+                nxt[r] = _row_sum(g, c + r, v)
+            for r in range(ns):
+                st[r] = nxt[r]
+            p = 0
+        else:
+            for j in range(take):
+                buf[p + j] = x[i + j]
+            p += take
+        i += take
+    return y, st, buf[:p].copy()
+
+
+@_compiled
+def _quantize(v: float, inv_lsb: float, lo: float, hi: float) -> tuple[float, bool]:
+    """:meth:`firmware_sim.dsp.AdcDac16.counts` for one value: (counts, hit a rail)."""
+    raw = np.rint(v * inv_lsb)
+    q = _max(_min(raw, hi), lo)
+    return q, (raw > hi or raw < lo)
+
+
+@_compiled
+def daq_block(
+    v_in: ArrayF, adc_inv: float, adc_lo: float, adc_hi: float, in_scale: float, normal: int,
+    bg: ArrayF, bstate: ArrayF, bpend: ArrayF, bchunk: int,
+    held: float, counter: int, reset_period: int,
+    filter_on: bool, fg: ArrayF, fstate: ArrayF, fpend: ArrayF, fchunk: int,
+    mode: int, um_per_n: float, depth_a: float, depth_b: float, out_v_per_um: float,
+    dac_inv: float, dac_lo: float, dac_hi: float, dac_lsb: float, fifo: ArrayF,
+) -> tuple[ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, float, bool, bool]:
+    """One block of the DAQ chain of Fig. 13 (A/D, Butterworth, |·|, peak hold with its reset
+    timer, first-order filter, model, D/A, output delay), the numpy path's operations in order.
+
+    ``mode`` 1 = deflection (F·µm/N), 2 = depth (Fig. 2 fit), 0 = 0 V. The filter states and
+    pending samples, the held peak and the delay line come back new: ``(force_n, butter,
+    captured, filtered, pin, bstate, bpend, fstate, fpend, fifo, held, in_sat, out_sat)``.
+    """
+    m = v_in.shape[0]
+    force = np.empty((m, 3))
+    in_sat = False
+    for i in range(m):
+        for c in range(3):
+            q, hit = _quantize(v_in[i, c], adc_inv, adc_lo, adc_hi)
+            in_sat = in_sat or hit
+            force[i, c] = q * in_scale
+    x = np.empty(m)
+    for i in range(m):
+        x[i] = force[i, normal]
+    butter, bstate, bpend = _sos_block(bg, bstate, bpend, x, bchunk)
+    ab = np.abs(butter)
+    # peak hold: restarts at samples n with n mod P = 0 of the device's own counter
+    captured = np.empty(m)
+    first = (-counter) % reset_period if reset_period else m
+    if m:
+        if first >= m:
+            acc = ab[0]
+            for i in range(m):
+                acc = _max(acc, ab[i])
+                captured[i] = acc
+            for i in range(m):
+                captured[i] = _max(captured[i], held)
+        else:
+            if first:
+                acc = ab[0]
+                for i in range(first):
+                    acc = _max(acc, ab[i])
+                    captured[i] = _max(acc, held)
+            for s in range(first, m, reset_period):
+                acc = ab[s]
+                for i in range(s, min(s + reset_period, m)):
+                    acc = _max(acc, ab[i])
+                    captured[i] = acc
+        held = captured[m - 1]
+    if filter_on:
+        filtered, fstate, fpend = _sos_block(fg, fstate, fpend, captured, fchunk)
+    else:
+        filtered = captured
+    volts = np.zeros(m)
+    out_sat = False
+    if mode == 1 or mode == 2:
+        for i in range(m):
+            f = filtered[i]
+            if mode == 1:
+                pred = f * um_per_n
+            else:
+                f = _max(f, 0.0)
+                pred = depth_a * f * f + depth_b * f
+            q, hit = _quantize(pred * out_v_per_um, dac_inv, dac_lo, dac_hi)
+            out_sat = out_sat or hit
+            volts[i] = q * dac_lsb
+    d = fifo.shape[0]
+    if d:
+        line = np.concatenate((fifo, volts))
+        pin = line[:m].copy()
+        fifo = line[m:].copy()
+    else:
+        pin = volts
+    return force, butter, captured, filtered, pin, bstate, bpend, fstate, fpend, fifo, held, in_sat, out_sat

@@ -11,6 +11,7 @@ import pytest
 
 from firmware_sim import kernels
 from firmware_sim.base import Params
+from firmware_sim.daq import Daq
 from firmware_sim.machine import Machine
 from firmware_sim.testing import ArrayInputs, CollectOutputs
 from protocols.frames import Command, Conditions, Control, Mode
@@ -121,6 +122,64 @@ def test_rig_logs_identical_on_both_paths() -> None:
         out = run_rig(experiment_rig("linear-groove", compensation="deflection", duration_s=0.4), Transport.DIRECT)
         hashes.append(logs_hash(out.logs))
     assert hashes[0] == hashes[1]
+
+
+def run_daq(path: str, params: dict[str, float | int | str], cuts: list[int], amplitude_v: float
+            ) -> tuple[Daq, CollectOutputs]:
+    """0.2 s of a noisy two-flute force on the DAQ, the mode switched and the peak reset by
+    events, time advanced to the given instants."""
+    kernels.select(path)
+    daq = Daq(Params(Daq.PARAMS, params), H)
+    assert daq.use_kernel == (path == "numba")
+    rng = np.random.default_rng(3)
+    t = np.arange(2100) / 10_000.0
+    fz = amplitude_v * np.abs(np.sin(2 * np.pi * 166.7 * t)) ** 3 + 0.01 * rng.standard_normal(t.size)
+    volts = np.stack([0.1 * rng.standard_normal(t.size), -0.0 * t, fz], axis=1)
+    inp = ArrayInputs(H, {"force": np.clip(volts, -10.0, 10.0) + 1e-3 * (volts > 10.0)})
+    out = CollectOutputs()
+    events = [(0, Control(Command.START, Mode.DEFLECTION, 0, 0)),
+              (61_234_567, Control(Command.RESET_PEAK, Mode.DEFLECTION, 1, 61_234)),
+              (90_000_000, Control(Command.SET_MODE, Mode.DEPTH, 2, 90_000)),
+              (150_000_000, Control(Command.SET_MODE, Mode.NONE, 3, 150_000))]
+    for t_ns in cuts:
+        while events and events[0][0] <= t_ns:
+            te, e = events.pop(0)
+            daq.advance(te, inp, out)
+            daq.on_event(te, e, out)
+        daq.advance(t_ns, inp, out)
+    return daq, out
+
+
+DAQ_CASES = {
+    "default": ({}, 3.0),
+    "saturating in and out": ({"daq.out_volts_per_um": 0.5}, 12.0),
+    "no filter, no delay, no reset timer": ({"daq.filter_enabled": False, "daq.output_delay_samples": 0,
+                                              "daq.capture.old_reset_period_s": 0.0}, 3.0),
+    "delay 3, reset every 7 ms, log every 3rd": ({"daq.output_delay_samples": 3, "daq.log_every": 3,
+                                                  "daq.capture.old_reset_period_s": 0.007}, 3.0),
+}
+
+
+@needs_numba
+@pytest.mark.usefixtures("restore_path")
+@pytest.mark.parametrize("case", sorted(DAQ_CASES))
+def test_daq_kernel_equals_numpy(case: str) -> None:
+    params, amplitude = DAQ_CASES[case]
+    rng = np.random.default_rng(7)
+    servo = [*range(SERVO_NS + 100_000, 200_000_000, SERVO_NS), 200_000_000]
+    odd = sorted({*rng.integers(1, 200_000_000, 150).tolist(), 200_000_000})
+    a = run_daq("numpy", params, servo, amplitude)
+    b = run_daq("numba", params, servo, amplitude)
+    c = run_daq("numba", params, odd, amplitude)
+    assert a[1].notes == b[1].notes
+    assert sorted(a[1].notes) == sorted(c[1].notes)  # the same notes at the same instants, whatever the blocks
+    for x, y in ((a, b), (a, c)):
+        assert x[1].array("daq_out").tobytes() == y[1].array("daq_out").tobytes()
+        lx, ly = x[0].logs(), y[0].logs()
+        for k in lx:
+            assert lx[k].shape == ly[k].shape and lx[k].tobytes() == ly[k].tobytes(), k
+    if "saturating" in case:
+        assert a[0].input_saturated_samples > 0 and a[0].output_saturated_samples > 0
 
 
 def test_bad_backend_name_is_one_line_and_falls_back() -> None:
