@@ -45,7 +45,7 @@ def main() -> int:
     ap.add_argument("--duration", type=float, default=4.0, help="simulated seconds per run (default 4)")
     ap.add_argument("--repeat", type=int, default=3, help="runs per path, alternating (default 3)")
     args = ap.parse_args()
-    if not kernels.AVAILABLE:
+    if not kernels.available():
         print("numba is not installed (or HILBRIDGE_KERNELS=numpy): nothing to compare", file=sys.stderr)
         return 2
     paths = ("numpy", "numba")

@@ -34,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 from numpy.lib.stride_tricks import sliding_window_view
 
+from firmware_sim.design_cache import memoised
 from protocols.converter import Converter16
 
 ArrayF = npt.NDArray[np.float64]
@@ -74,9 +75,13 @@ def butter_lowpass_sos(order: int, cutoff_hz: float, sample_hz: float) -> ArrayF
             f"butter_lowpass_sos: cut-off {cutoff_hz!r} Hz must be in (0, {nyq:g}) Hz, the "
             f"Nyquist frequency of {sample_hz:g} Hz sampling; lower the cut-off or raise the rate"
         )
-    from scipy import signal  # at first use: importing it costs ~0.5 s
 
-    return np.asarray(signal.butter(int(order), cutoff_hz, btype="low", fs=sample_hz, output="sos"))
+    def design() -> tuple[ArrayF, ...]:
+        from scipy import signal  # at first use: importing it costs ~1 s
+
+        return (np.asarray(signal.butter(int(order), cutoff_hz, btype="low", fs=sample_hz, output="sos")),)
+
+    return memoised("butter_lowpass_sos", (int(order), float(cutoff_hz), float(sample_hz)), design)[0]
 
 
 class SosFilter:
@@ -162,12 +167,11 @@ class SosFilter:
         return st.reshape(self.sos.shape[0], 2, *self._tail).copy()
 
     def _chunk_matrix(self, m: int) -> ArrayF:
+        """``G_m``: the responses of sosfilt (:func:`sosfilt_exact`) to each unit state and unit impulse."""
         k = self.n_state + m
         basis = np.eye(k)
         zi = basis[:, : self.n_state].reshape(k, self.sos.shape[0], 2).transpose(1, 0, 2)
-        from scipy import signal  # at first use: importing it costs ~0.5 s
-
-        y, zf = signal.sosfilt(self.sos, basis[:, self.n_state :], axis=-1, zi=np.ascontiguousarray(zi))
+        y, zf = sosfilt_exact(self.sos, basis[:, self.n_state :], np.ascontiguousarray(zi))
         top = y.T  # (m, k): output i for unit state / unit impulse j
         bottom = zf.transpose(0, 2, 1).reshape(self.n_state, k)
         return np.ascontiguousarray(np.vstack((top, bottom)))
@@ -212,6 +216,33 @@ class SosFilter:
             r = _matvec(g, np.concatenate((state, self._pend, self._zeros[: c - q])))
             parts.append(r[:q])
         return np.concatenate(parts)
+
+
+def sosfilt_exact(sos: ArrayF, x: ArrayF, zi: ArrayF) -> tuple[ArrayF, ArrayF]:
+    """``scipy.signal.sosfilt(sos, x, axis=-1, zi=zi)`` for x of shape (rows, n) and zi of shape
+    (sections, rows, 2), in plain Python with sosfilt's own update order, per sample and section::
+
+        y = b0·x + z0;   z0 = b1·x − a1·y + z1;   z1 = b2·x − a2·y
+
+    (bit-identical to scipy's; for the few samples of a chunk matrix, without importing
+    scipy.signal).
+    """
+    rows, n = x.shape
+    coef = [tuple(float(v) for v in sec) for sec in sos]
+    y = np.empty((rows, n))
+    zf = np.array(zi, dtype=np.float64)
+    for r in range(rows):
+        z = [[float(zf[s, r, 0]), float(zf[s, r, 1])] for s in range(len(coef))]
+        for i, xv in enumerate(x[r].tolist()):
+            for s, (b0, b1, b2, _, a1, a2) in enumerate(coef):
+                xn = b0 * xv + z[s][0]
+                z[s][0] = b1 * xv - a1 * xn + z[s][1]
+                z[s][1] = b2 * xv - a2 * xn
+                xv = xn
+            y[r, i] = xv
+        for s in range(len(coef)):
+            zf[s, r, 0], zf[s, r, 1] = z[s]
+    return y, zf
 
 
 def _matvec(g: ArrayF, v: ArrayF) -> ArrayF:

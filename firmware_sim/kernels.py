@@ -26,8 +26,10 @@ Rules the kernels keep so that they match numpy to the bit:
 * float → int conversions truncate (``astype``), integer ``%`` is floor-modulo.
 
 Compilation: numba caches the machine code next to this file (``__pycache__``), or in
-``NUMBA_CACHE_DIR``; a cache miss (first run, another CPU model) costs a few seconds of
-compilation in each process that uses a kernel, at its first block.
+``NUMBA_CACHE_DIR`` / the user's cache directory; a cache miss (first run, another CPU
+model, a changed kernel) costs ~5 s of compilation in the first process that uses the
+kernels, at their first call. Where no cache can be written (a read-only checkout and home, as in
+the CI's VM) the numpy path is taken, so no process compiles without keeping the result.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import math
 import os
 import sys
 from collections.abc import Callable
-from typing import Any, TypeVar, cast
+from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -68,24 +70,62 @@ def _numba_wanted() -> bool:
     return True
 
 
-#: True when the kernels below are compiled (numba imported and wanted).
-AVAILABLE = _numba_wanted()
-_active = ["numba" if AVAILABLE else "numpy"]
+def _probe() -> int:
+    return 0
 
-if AVAILABLE:
+
+def _cache_usable() -> bool:
+    """Whether numba can keep the compiled code for this file (``__pycache__`` beside it or a
+    writable user cache). Without a cache every process would compile again (seconds, or
+    minutes on an emulated CPU), so the numpy path is taken instead: same results."""
     import numba
 
-    def _compiled(fn: F) -> F:
-        return cast(F, numba.njit(cache=True, nogil=True, error_model="numpy")(fn))
-else:
+    try:
+        numba.njit(cache=True)(_probe)
+    except RuntimeError:  # numba: "cannot cache function …: no locator available"
+        return False
+    return True
 
-    def _compiled(fn: F) -> F:
-        return fn
+
+#: The functions below that :func:`_load` compiles (replacing them in this module's namespace).
+_KERNELS: list[str] = []
+#: [whether numba is loaded and the kernels compiled (None: not decided yet), the devices' path]
+_state: list[Any] = [None, None]
+
+
+def _compiled(fn: F) -> F:
+    """Mark ``fn`` as a kernel: plain Python (the definition of its arithmetic) until
+    :func:`_load` compiles it. numba is imported only by a process that builds a device with a
+    kernel (~0.8 s: its import and its first dispatch), not by every process that imports this."""
+    _KERNELS.append(fn.__name__)
+    return fn
+
+
+def _load() -> bool:
+    """Import numba and compile (or load from the cache) every kernel, once per process."""
+    if _state[0] is None:
+        ok = _numba_wanted() and _cache_usable()
+        if ok:
+            import numba
+
+            g = globals()
+            for name in _KERNELS:  # callees resolve these globals when their caller compiles
+                g[name] = numba.njit(cache=True, nogil=True, error_model="numpy")(g[name])
+        _state[0] = ok
+    return bool(_state[0])
+
+
+def available() -> bool:
+    """True when the compiled kernels can be used here (numba installed, wanted, its cache usable)."""
+    return _load()
 
 
 def compiled() -> bool:
-    """True when devices built from now on use the compiled kernels."""
-    return _active[0] == "numba"
+    """True when devices built from now on use the compiled kernels (``HILBRIDGE_KERNELS``, or
+    :func:`select`)."""
+    if _state[1] is None:
+        _state[1] = "numba" if _load() else "numpy"
+    return bool(_state[1] == "numba")
 
 
 def select(backend: str) -> None:
@@ -93,9 +133,10 @@ def select(backend: str) -> None:
     tests compare the two in one process; a run takes ``HILBRIDGE_KERNELS``)."""
     if backend not in ("numba", "numpy"):
         raise ValueError(f"kernels.select: {backend!r} is not 'numba' or 'numpy'")
-    if backend == "numba" and not AVAILABLE:
-        raise RuntimeError("kernels.select('numba'): numba is not installed or HILBRIDGE_KERNELS=numpy")
-    _active[0] = backend
+    if backend == "numba" and not _load():
+        raise RuntimeError("kernels.select('numba'): numba is not installed, its cache is not writable, "
+                           "or HILBRIDGE_KERNELS=numpy")
+    _state[1] = backend
 
 
 # --------------------------------------------------------------------------------------

@@ -57,6 +57,7 @@ from firmware_sim.cutting import (
     flute_reach_um,
     normal_stiffness_n_per_m,
 )
+from firmware_sim.design_cache import memoised
 from firmware_sim.dsp import NormalStream
 from firmware_sim.plant import zoh_terms
 from protocols.frames import Command, Conditions, Control, Event
@@ -285,16 +286,21 @@ class Machine(Device):
     @staticmethod
     def _loadcell_tf(fn_hz: float, zeta: float, tau_s: float, dt_s: float) -> tuple[ArrayF, ArrayF]:
         """(b, a) of ``ωn²/(s² + 2ζωn s + ωn²) · τs/(τs + 1)`` discretized exactly (ZOH) at ``dt_s``."""
-        wn = 2 * math.pi * fn_hz
-        num = np.polymul([wn * wn], [tau_s, 0.0])
-        den = np.polymul([1.0, 2 * zeta * wn, wn * wn], [tau_s, 1.0])
-        # imported here, not with the module: a process that only reads the parameters skips it
-        from scipy import signal
 
-        a_c, b_c, c_c, d_c = signal.tf2ss(num, den)
-        a_d, b_d, c_d, d_d, _ = signal.cont2discrete((a_c, b_c, c_c, d_c), dt_s, method="zoh")
-        b, a = signal.ss2tf(a_d, b_d, c_d, d_d)
-        return np.asarray(b[0], dtype=np.float64), np.asarray(a, dtype=np.float64)
+        def design() -> tuple[ArrayF, ...]:
+            wn = 2 * math.pi * fn_hz
+            num = np.polymul([wn * wn], [tau_s, 0.0])
+            den = np.polymul([1.0, 2 * zeta * wn, wn * wn], [tau_s, 1.0])
+            # imported here, not with the module: a process that only reads the parameters skips it
+            from scipy import signal
+
+            a_c, b_c, c_c, d_c = signal.tf2ss(num, den)
+            a_d, b_d, c_d, d_d, _ = signal.cont2discrete((a_c, b_c, c_c, d_c), dt_s, method="zoh")
+            b, a = signal.ss2tf(a_d, b_d, c_d, d_d)
+            return np.asarray(b[0], dtype=np.float64), np.asarray(a, dtype=np.float64)
+
+        b, a = memoised("loadcell_zoh", (float(fn_hz), float(zeta), float(tau_s), float(dt_s)), design)
+        return b, a
 
     @property
     def loadcell_filters(self) -> list[tuple[ArrayF, ArrayF]]:

@@ -17,7 +17,7 @@ from firmware_sim.testing import ArrayInputs, CollectOutputs
 from protocols.frames import Command, Conditions, Control, Mode
 from protocols.wires import thesis_harness
 
-needs_numba = pytest.mark.skipif(not kernels.AVAILABLE, reason="numba not installed (or HILBRIDGE_KERNELS=numpy)")
+needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba not installed (or HILBRIDGE_KERNELS=numpy)")
 
 H = thesis_harness()
 SERVO_NS = H.wire("servo").period_ns
