@@ -34,6 +34,7 @@ import numpy as np
 import numpy.typing as npt
 from numpy.lib.stride_tricks import sliding_window_view
 
+from firmware_sim.design_cache import memoised
 from protocols.converter import Converter16
 
 ArrayF = npt.NDArray[np.float64]
@@ -74,9 +75,13 @@ def butter_lowpass_sos(order: int, cutoff_hz: float, sample_hz: float) -> ArrayF
             f"butter_lowpass_sos: cut-off {cutoff_hz!r} Hz must be in (0, {nyq:g}) Hz, the "
             f"Nyquist frequency of {sample_hz:g} Hz sampling; lower the cut-off or raise the rate"
         )
-    from scipy import signal  # at first use: importing it costs ~0.5 s
 
-    return np.asarray(signal.butter(int(order), cutoff_hz, btype="low", fs=sample_hz, output="sos"))
+    def design() -> tuple[ArrayF, ...]:
+        from scipy import signal  # at first use: importing it costs ~1 s
+
+        return (np.asarray(signal.butter(int(order), cutoff_hz, btype="low", fs=sample_hz, output="sos")),)
+
+    return memoised("butter_lowpass_sos", (int(order), float(cutoff_hz), float(sample_hz)), design)[0]
 
 
 class SosFilter:
@@ -96,7 +101,9 @@ class SosFilter:
     missing future samples set to zero; they meet exact zeros in ``G_C`` (causality), so
     those outputs are bit-identical to the ones the completed chunk gives later. The
     state advances only at chunk ends. Cost: one small matrix-vector product per chunk
-    touched (~1 µs for C = 10), against ~30 µs per ``sosfilt`` call.
+    touched (~2 µs for C = 10), against ~30 µs per ``sosfilt`` call. The products are
+    summed in a fixed order (:func:`_matvec`, not BLAS), so the compiled DAQ kernel
+    reproduces them exactly.
 
     Parameters
     ----------
@@ -133,6 +140,21 @@ class SosFilter:
         self._pend: ArrayF = np.zeros((0, *self._tail))  # samples of the current chunk so far
 
     @property
+    def chunk_matrix(self) -> ArrayF:
+        """``G_C``: rows 0 … C−1 the chunk's outputs, then the state at its end, from [state; x]."""
+        return self._g
+
+    @property
+    def block_state(self) -> tuple[ArrayF, ArrayF]:
+        """(state at the current chunk's start, the chunk's samples so far): what a compiled
+        block (:func:`firmware_sim.kernels.daq_block`) continues from."""
+        return self._state, self._pend
+
+    def set_block_state(self, state: ArrayF, pending: ArrayF) -> None:
+        """Continue from the state a compiled block left (the inverse of :attr:`block_state`)."""
+        self._state, self._pend = state, pending
+
+    @property
     def zi(self) -> ArrayF:
         """The state after the last sample, in ``sosfilt``'s layout (n_sections, 2[, C])."""
         st = self._state
@@ -145,12 +167,11 @@ class SosFilter:
         return st.reshape(self.sos.shape[0], 2, *self._tail).copy()
 
     def _chunk_matrix(self, m: int) -> ArrayF:
+        """``G_m``: the responses of sosfilt (:func:`sosfilt_exact`) to each unit state and unit impulse."""
         k = self.n_state + m
         basis = np.eye(k)
         zi = basis[:, : self.n_state].reshape(k, self.sos.shape[0], 2).transpose(1, 0, 2)
-        from scipy import signal  # at first use: importing it costs ~0.5 s
-
-        y, zf = signal.sosfilt(self.sos, basis[:, self.n_state :], axis=-1, zi=np.ascontiguousarray(zi))
+        y, zf = sosfilt_exact(self.sos, basis[:, self.n_state :], np.ascontiguousarray(zi))
         top = y.T  # (m, k): output i for unit state / unit impulse j
         bottom = zf.transpose(0, 2, 1).reshape(self.n_state, k)
         return np.ascontiguousarray(np.vstack((top, bottom)))
@@ -168,23 +189,23 @@ class SosFilter:
         g = self._g
         p = self._pend.shape[0]
         if p == 0 and m == c:  # the usual case: one whole aligned chunk
-            r = g @ np.concatenate((self._state, xa))
+            r = _matvec(g, np.concatenate((self._state, xa)))
             self._state = r[c:]
             return r[:c]
         if m == 0:
             return xa.copy()
         if p + m < c:  # still inside the current chunk
             pend = np.concatenate((self._pend, xa))
-            r = g @ np.concatenate((self._state, pend, self._zeros[: c - p - m]))
+            r = _matvec(g, np.concatenate((self._state, pend, self._zeros[: c - p - m])))
             self._pend = pend
             return r[p : p + m]
         parts: list[ArrayF] = []
         i = c - p
-        r = g @ np.concatenate((self._state, self._pend, xa[:i]))
+        r = _matvec(g, np.concatenate((self._state, self._pend, xa[:i])))
         parts.append(r[p:c])
         state = r[c:]
         while m - i >= c:
-            r = g @ np.concatenate((state, xa[i : i + c]))
+            r = _matvec(g, np.concatenate((state, xa[i : i + c])))
             parts.append(r[:c])
             state = r[c:]
             i += c
@@ -192,9 +213,50 @@ class SosFilter:
         self._pend = xa[i:].copy()
         q = m - i
         if q:
-            r = g @ np.concatenate((state, self._pend, self._zeros[: c - q]))
+            r = _matvec(g, np.concatenate((state, self._pend, self._zeros[: c - q])))
             parts.append(r[:q])
         return np.concatenate(parts)
+
+
+def sosfilt_exact(sos: ArrayF, x: ArrayF, zi: ArrayF) -> tuple[ArrayF, ArrayF]:
+    """``scipy.signal.sosfilt(sos, x, axis=-1, zi=zi)`` for x of shape (rows, n) and zi of shape
+    (sections, rows, 2), in plain Python with sosfilt's own update order, per sample and section::
+
+        y = b0·x + z0;   z0 = b1·x − a1·y + z1;   z1 = b2·x − a2·y
+
+    (bit-identical to scipy's; for the few samples of a chunk matrix, without importing
+    scipy.signal).
+    """
+    rows, n = x.shape
+    coef = [tuple(float(v) for v in sec) for sec in sos]
+    y = np.empty((rows, n))
+    zf = np.array(zi, dtype=np.float64)
+    for r in range(rows):
+        z = [[float(zf[s, r, 0]), float(zf[s, r, 1])] for s in range(len(coef))]
+        for i, xv in enumerate(x[r].tolist()):
+            for s, (b0, b1, b2, _, a1, a2) in enumerate(coef):
+                xn = b0 * xv + z[s][0]
+                z[s][0] = b1 * xv - a1 * xn + z[s][1]
+                z[s][1] = b2 * xv - a2 * xn
+                xv = xn
+            y[r, i] = xv
+        for s in range(len(coef)):
+            zf[s, r, 0], zf[s, r, 1] = z[s]
+    return y, zf
+
+
+def _matvec(g: ArrayF, v: ArrayF) -> ArrayF:
+    """``g @ v`` in a fixed order of operations: each output is numpy's sum of the products
+    ``g[i, j]·v[j]`` (pairwise summation, from +0.0), not a BLAS kernel's, whose order and
+    fused multiply-adds depend on the library build and the CPU.
+
+    :func:`firmware_sim.kernels.daq_block` computes the same sums in the same order, so the
+    compiled DAQ and this path agree to the bit. For blocks of C channels (v of shape (k, C))
+    each output is the plain left-to-right sum.
+    """
+    if v.ndim == 1:
+        return (g * v).sum(axis=1)
+    return (g[:, :, None] * v[None, :, :]).sum(axis=1)
 
 
 def tau_s_from_alpha(alpha: float, sample_period_s: float) -> float:
@@ -285,6 +347,17 @@ class PeakHold:
     @property
     def held(self) -> float:
         return self._held
+
+    @property
+    def counter(self) -> int:
+        """Samples processed since :meth:`reset` (the reset timer's count)."""
+        return self._n
+
+    def set_after_block(self, held: float, m: int) -> None:
+        """The state after a block of ``m`` samples a compiled block processed, whose last
+        output was ``held``."""
+        self._held = held
+        self._n += m
 
     def process(self, x: npt.ArrayLike) -> ArrayF:
         """Held maximum after each sample of the block (shape (M,))."""
@@ -408,23 +481,23 @@ class AdcDac16:
     def __init__(self, converter: Converter16 | None = None) -> None:
         self.converter = converter or Converter16()
         self.lsb_v = self.converter.volts_per_count
-        self._inv = 1.0 / self.lsb_v
-        self._lo = float(self.converter.min_count)
-        self._hi = float(self.converter.max_count)
+        self.inv_lsb = 1.0 / self.lsb_v
+        self.min_count = float(self.converter.min_count)
+        self.max_count = float(self.converter.max_count)
 
     def counts(self, volts: ArrayF) -> tuple[ArrayF, bool]:
         """Counts (as floats) and whether any sample hit a rail."""
-        raw = np.rint(volts * self._inv)
-        q = np.minimum(raw, self._hi)
-        np.maximum(q, self._lo, out=q)
+        raw = np.rint(volts * self.inv_lsb)
+        q = np.minimum(raw, self.max_count)
+        np.maximum(q, self.min_count, out=q)
         # a rail was hit iff clipping changed a value; comparing the bytes is exact and ~20x
         # faster than (q != raw).any() on a 10-sample block
         return q, q.tobytes() != raw.tobytes()
 
     def saturated_mask(self, volts: ArrayF) -> npt.NDArray[np.bool_]:
         """Which samples would hit a rail."""
-        raw = np.rint(volts * self._inv)
-        return (raw > self._hi) | (raw < self._lo)
+        raw = np.rint(volts * self.inv_lsb)
+        return (raw > self.max_count) | (raw < self.min_count)
 
     def quantize(self, volts: ArrayF) -> tuple[ArrayF, bool]:
         """Volts after the converter and whether any sample saturated."""
