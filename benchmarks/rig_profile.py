@@ -45,7 +45,7 @@ HOT: tuple[tuple[Any, str, str], ...] = (
     (daq.Daq, "advance", "daq"),
     (node.NodeRuntime, "sample", "input sampling (inside the devices)"),
     (node.NodeRuntime, "_flush", "frame packing + send"),
-    (node.NodeRuntime, "_handle", "frame delivery"),
+    (node.NodeRuntime, "receive", "frame delivery"),
     (virtual_bus.VirtualBus, "send", "  python-can virtual send"),
 )
 

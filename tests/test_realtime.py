@@ -22,7 +22,8 @@ from bridge.rig.config import Rig
 from bridge.rig.hardware import split_config
 from bridge.rig.orchestrate import node_command, run_rig
 from bridge.runtime.epoch import EpochGate, read_epoch
-from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime, _LatestStream
+from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime
+from bridge.runtime.streams import ArrivalStamp, LatestValueStore
 from bridge.transports.busmap import Transport, hub_map
 from bridge.transports.hub import HubServer
 from bridge.transports.reconnect import ReconnectingBus
@@ -33,7 +34,7 @@ from protocols.wires import Node
 
 def test_latest_value_store_holds_gaps_and_drops_late_frames() -> None:
     rig = experiment_rig("linear-groove")
-    s = _LatestStream(rig.harness.wire("force"))
+    s = LatestValueStore(rig.harness.wire("force"), ArrivalStamp())
     frame = np.ones((10, 3))
     s.store(0, frame * 1.0)
     s.store(20, frame * 3.0)  # samples 10..19 never came: held at the last value

@@ -117,7 +117,7 @@ def run_realtime_node(args: argparse.Namespace, rig: Any, hardware: Hardware | N
         try:
             rt.run(progress)
         except KeyboardInterrupt:
-            rt._finish()
+            rt.finish()
             print(f"{args.device}: interrupted at t = {rt.t_done_ns / 1e9:.6f} s", file=sys.stderr)
         if args.progress:
             print(f"progress {rt.t_done_ns / 1e9:.6f}", flush=True)

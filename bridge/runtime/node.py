@@ -15,7 +15,27 @@ applied at exactly ``stamp + latency``. Heartbeats keep promises moving when a p
 has nothing else to say, and a final heartbeat in state STOPPED or FAULT ends its streams.
 
 The same runtime runs one node per process (``run()``, blocking on the bus it is
-starved on) or many nodes cooperatively in one process (:func:`run_cooperative`).
+starved on) or many nodes cooperatively in one process (:mod:`bridge.runtime.schedulers`).
+
+Extension points
+----------------
+A runtime with other rules (real time, :mod:`bridge.runtime.realtime`) is built from the
+documented parts below, never from this module's private names:
+
+* the **input store** (``input_store``, a class or factory following
+  :class:`bridge.runtime.streams.InputStore`): how an input wire files its frames and answers
+  the device's reads;
+* three **frame hooks**, called by :meth:`NodeRuntime.receive` for every frame read from a
+  bus, in the manner of python-can's ``BusABC._recv_internal`` (the base calls them, a
+  subclass overrides them and calls ``super()``): :meth:`NodeRuntime.handle_stream_frame`,
+  :meth:`NodeRuntime.handle_event_frame`, :meth:`NodeRuntime.handle_error_frame`;
+* the **stepping primitives** a loop is made of: :meth:`NodeRuntime.run_soon_calls`,
+  :meth:`NodeRuntime.apply_events`, :meth:`NodeRuntime.advance_to`,
+  :meth:`NodeRuntime.end_producer`, :meth:`NodeRuntime.inputs_ended`,
+  :meth:`NodeRuntime.finish`, and the node's physical buses, :attr:`NodeRuntime.links`.
+
+A scheduler that reads frames itself hands them over with :meth:`NodeRuntime.deliver`
+(any frame) or :meth:`NodeRuntime.deliver_stream` (a stream frame whose wire it looked up).
 """
 
 from __future__ import annotations
@@ -25,13 +45,22 @@ import queue
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 
 import can
 import numpy as np
 import numpy.typing as npt
 
-from bridge.runtime.streams import INF, InStream, OutStream, WireMessage
-from firmware_sim.base import Device, DeviceState, Inputs, Outputs
+from bridge.runtime.streams import (
+    INF,
+    InputStore,
+    InStream,
+    LostSamples,
+    OutStream,
+    StreamReadError,
+    WireMessage,
+)
+from firmware_sim.base import ArrayF, Device, DeviceState, Inputs, Outputs
 from protocols.counters import unwrap
 from protocols.errors import FrameError, HilbridgeError
 from protocols.frames import (
@@ -47,6 +76,9 @@ from protocols.wires import EventFrame, EventKind, Harness, StreamWire
 log = logging.getLogger("hilbridge.node")
 TRAFFIC_WINDOW_NS = 10_000_000  # bus traffic is accounted in 10 ms windows of virtual time
 
+#: (frame ID, extended?) -> (logical bus name, the wire or event frame with that ID there)
+DispatchTable = dict[tuple[int, bool], tuple[str, StreamWire | EventFrame]]
+
 
 class NodeError(HilbridgeError, RuntimeError):
     """A node cannot go on; the message says which wire or frame and why."""
@@ -54,6 +86,23 @@ class NodeError(HilbridgeError, RuntimeError):
 
 class InputTimeout(NodeError):
     """A node waited too long for an input (its producer stopped sending)."""
+
+
+@dataclass
+class BusLink:
+    """One physical bus of a node: the python-can bus and the logical harness buses it carries.
+
+    ``table`` maps a frame's (ID, extended?) to its logical bus and wire or event frame.
+    """
+
+    bus: can.BusABC
+    names: list[str] = field(default_factory=list)
+    table: DispatchTable = field(default_factory=dict)
+
+    @property
+    def label(self) -> str:
+        """The logical buses it carries, ``+``-joined (``control+sensor`` on one interface)."""
+        return "+".join(sorted(self.names)) or "?"
 
 
 class NodeRuntime(Inputs, Outputs):
@@ -69,6 +118,9 @@ class NodeRuntime(Inputs, Outputs):
     heartbeat_hz : heartbeat rate in virtual time
     clock : monotonic clock in seconds (injectable for tests)
     on_frame : optional callback ``(bus_name, message, sent)`` for recorders/monitors
+    input_store : the store of each input wire, ``input_store(wire)`` (an
+        :class:`~bridge.runtime.streams.InputStore`; default the virtual-time
+        :class:`~bridge.runtime.streams.InStream`)
     """
 
     def __init__(
@@ -81,6 +133,7 @@ class NodeRuntime(Inputs, Outputs):
         heartbeat_hz: float = 100.0,
         clock: Callable[[], float] = time.monotonic,
         on_frame: Callable[[str, can.Message, bool], None] | None = None,
+        input_store: Callable[[StreamWire], InputStore] = InStream,
     ) -> None:
         self.device = device
         self.name = device.name
@@ -97,33 +150,33 @@ class NodeRuntime(Inputs, Outputs):
         self.frame_errors: list[str] = []
         self.notes: list[tuple[int, str]] = []
         self.faults: list[tuple[str, Fault]] = []
+        #: Events applied after their instant had passed (real time only; 0 in virtual time).
+        self.late_events = 0
         self._hb_period_ns = round(1e9 / heartbeat_hz)
         self._next_hb_ns = 0
         self._hb_counter = 0
         self._finished_sent = False
         self._last_progress = clock()
 
-        needed = set(harness.buses_of(self.name))
-        missing = needed - set(buses)
+        needed = harness.buses_of(self.name)
+        missing = [b for b in needed if b not in buses]
         if missing:
             raise NodeError(f"node {self.name!r} needs buses {sorted(missing)} that were not given")
         self.buses = {b: buses[b] for b in needed}
-        # One dispatch table per physical bus: a shared physical bus carries several logical ones.
-        self._physical: list[tuple[can.BusABC, dict[tuple[int, bool], tuple[str, StreamWire | EventFrame]]]] = []
+        #: The node's physical buses; a shared physical bus carries several logical ones.
+        self.links: list[BusLink] = []
         for bus_name, bus in self.buses.items():
-            table = next((t for b, t in self._physical if b is bus), None)
-            if table is None:
-                table = {}
-                self._physical.append((bus, table))
+            link = next((x for x in self.links if x.bus is bus), None)
+            if link is None:
+                link = BusLink(bus)
+                self.links.append(link)
+            link.names.append(bus_name)
             for item in harness.on_bus(bus_name):
-                table[(item.can_id, item.extended if isinstance(item, StreamWire) else False)] = (bus_name, item)
+                link.table[(item.can_id, item.extended if isinstance(item, StreamWire) else False)] = (bus_name, item)
 
         # Buses that can write several frames in one go (the hub client): used per device step.
-        self._batching = [b for b, _ in self._physical if hasattr(b, "begin_batch") and hasattr(b, "end_batch")]
-        self.inputs = {
-            w.name: InStream(w, StreamCodec(w), np.zeros((4096, len(w.channels))))
-            for w in harness.inputs_of(self.name)
-        }
+        self._batching = [x.bus for x in self.links if hasattr(x.bus, "begin_batch") and hasattr(x.bus, "end_batch")]
+        self.inputs: dict[str, InputStore] = {w.name: input_store(w) for w in harness.inputs_of(self.name)}
         self.outputs = {
             w.name: OutStream(w, StreamCodec(w), self.buses[w.bus]) for w in harness.outputs_of(self.name)
         }
@@ -161,41 +214,23 @@ class NodeRuntime(Inputs, Outputs):
         """
         self._soon.put(fn)
 
-    def _run_soon(self) -> None:
+    def run_soon_calls(self) -> None:
+        """Run the callables queued by :meth:`call_soon` (a loop does this between two advances)."""
         for _ in range(self._soon.qsize()):  # host-link commands (call_soon), between advances
             self._soon.get_nowait()()
 
     # -- Inputs ----------------------------------------------------------------------------
-    def sample(self, wire: str, t_ns: npt.ArrayLike) -> npt.NDArray[np.float64]:
-        s = self.inputs[wire]
-        if s.raw:
-            s.materialize()
-        w = s.wire
-        # row of sample floor((t − latency)/T) in data, which holds the value before sample 0
-        # in row 0: floor((t − latency + T)/T), clamped at 0
-        row = (np.asarray(t_ns, dtype=np.int64) + (w.period_ns - w.latency_ns)) // w.period_ns
-        if row.size and int(row.max()) > s.n:
-            if s.end_ns is None:
-                t_max = int(np.max(t_ns))
-                raise NodeError(
-                    f"{self.name}: device read {wire!r} at t={t_max} ns, sample {int(row.max()) - 1}, "
-                    f"but only {s.n} samples are held (device read past t_end: a device bug)"
-                )
-            np.minimum(row, s.n, out=row)
-        np.maximum(row, 0, out=row)
-        return s.data.take(row, axis=0)
+    def sample(self, wire: str, t_ns: npt.ArrayLike) -> ArrayF:
+        try:
+            return self.inputs[wire].sample(t_ns)
+        except StreamReadError as exc:
+            raise NodeError(f"{self.name}: {exc}") from None
 
-    def at(self, wire: str, t_ns: int) -> npt.NDArray[np.float64]:
-        s = self.inputs[wire]
-        if s.raw:
-            s.materialize()
-        idx = (t_ns - s.wire.latency_ns) // s.wire.period_ns
-        if idx >= s.n:
-            if s.end_ns is None:
-                raise NodeError(f"{self.name}: device read {wire!r} at t={t_ns} ns, sample {idx}, "
-                                f"but only {s.n} samples are held (device read past t_end: a device bug)")
-            idx = s.n - 1
-        return s.data[max(idx, -1) + 1].copy()
+    def at(self, wire: str, t_ns: int) -> ArrayF:
+        try:
+            return self.inputs[wire].at(t_ns)
+        except StreamReadError as exc:
+            raise NodeError(f"{self.name}: {exc}") from None
 
     # -- Outputs ---------------------------------------------------------------------------
     def emit(self, wire: str, values: npt.ArrayLike) -> None:
@@ -258,6 +293,11 @@ class NodeRuntime(Inputs, Outputs):
         data = self._event_codecs[frame].encode(event)
         self._send(self.buses[ef.bus], ef.bus, WireMessage.frame(ef.can_id, False, data, False))
 
+    def produces(self, frame: str) -> bool:
+        """True if the harness has an event frame ``frame`` and this node is its producer."""
+        ef = self._event_frames.get(frame)
+        return ef is not None and ef.producer == self.name
+
     def note(self, t_ns: int, text: str) -> None:
         self.notes.append((t_ns, text))
         log.info("%s t=%.6f s: %s", self.name, t_ns / 1e9, text)
@@ -272,78 +312,80 @@ class NodeRuntime(Inputs, Outputs):
             self.on_frame(bus_name, msg, True)
 
     # -- receiving -------------------------------------------------------------------------
-    def _drain(self, bus: can.BusABC, table: dict, timeout: float = 0.0) -> int:
+    def drain(self, link: BusLink, timeout: float = 0.0) -> int:
+        """Read every frame ``link`` holds (waiting up to ``timeout`` s for the first); the count."""
         got = 0
+        bus = link.bus
         msg = bus.recv(timeout)
         while msg is not None:
             got += 1
-            self._handle(msg, table)
+            self.receive(msg, link)
             msg = bus.recv(0.0)
         return got
 
-    def _handle(self, msg: can.Message, table: dict) -> None:
+    def receive(self, msg: can.Message, link: BusLink) -> None:
+        """One frame read from ``link``: counted, looked up and handed to its hook.
+
+        Error frames go to :meth:`handle_error_frame`, stream frames to
+        :meth:`handle_stream_frame`, event frames to :meth:`handle_event_frame`; remote
+        frames and unknown IDs are counted (the latter named in ``frame_errors``). A
+        malformed frame is counted and named, never raised.
+        """
         self.frames_received += 1
-        if msg.is_error_frame or msg.is_remote_frame:
+        if msg.is_error_frame:
+            self.handle_error_frame(link, msg)
             return
-        entry = table.get((msg.arbitration_id, msg.is_extended_id))
+        if msg.is_remote_frame:
+            return
+        entry = link.table.get((msg.arbitration_id, msg.is_extended_id))
         if entry is None:
             self._frame_error(f"unknown ID 0x{msg.arbitration_id:X} (not in the harness): ignored")
             return
         bus_name, item = entry
         if self.on_frame is not None:
             self.on_frame(bus_name, msg, False)
-        if isinstance(item, StreamWire):
-            self._stream_frame(item, msg.data)
-            return
         try:
-            self._on_event_frame(item, msg.data)
+            if isinstance(item, StreamWire):
+                self.handle_stream_frame(item, msg.data)
+            else:
+                self.handle_event_frame(item, msg.data)
         except FrameError as exc:
             self._frame_error(str(exc))
 
-    def _stream_frame(self, wire: StreamWire, data: bytes | bytearray) -> None:
-        """One stream frame for this node; a malformed one is counted and named, not raised."""
+    def deliver_stream(self, wire: StreamWire, data: bytes | bytearray) -> None:
+        """A stream frame of ``wire`` read by someone else (a scheduler that looked the wire up itself).
+
+        Same as :meth:`receive` for a plain stream frame, without the lookups; a node with
+        an ``on_frame`` callback must get the frame through :meth:`receive` instead.
+        """
+        self.frames_received += 1
         try:
-            self._on_stream(wire, data)
+            self.handle_stream_frame(wire, data)
         except FrameError as exc:
             self._frame_error(str(exc))
 
-    def _frame_error(self, text: str) -> None:
-        if len(self.frame_errors) < 1000:
-            self.frame_errors.append(text)
-        if len(self.frame_errors) <= 10:
-            log.warning("%s: %s", self.name, text)
+    # -- the frame hooks ---------------------------------------------------------------------
+    def handle_stream_frame(self, wire: StreamWire, data: bytes | bytearray) -> None:
+        """Hook: a stream frame of ``wire`` arrived (``data``: index header + payload).
 
-    def _on_stream(self, wire: StreamWire, data: bytes | bytearray) -> None:
-        s = self.inputs.get(wire.name)
+        The base takes the promise the frame carries (if its producer sends us events) and
+        files it in the wire's input store. Raise ``FrameError`` for a malformed frame.
+        Override to observe frames; call ``super().handle_stream_frame(wire, data)``.
+        """
         if wire.name in self._promising_wires:
             self._promise(wire.producer, wire.bus, None, wire, data)
-        if s is None:
-            return
-        if len(data) < s.need:
-            s.codec.decode(data)  # raises FrameError naming the wire and the lengths
-        # unwrap(low, s.n) inlined: this runs for every frame
-        delta = ((data[0] | (data[1] << 8)) - s.n) & 0xFFFF
-        index = s.n + (delta - 0x10000 if delta >= 0x8000 else delta)
-        if index == s.n and not s.future:  # the usual case: the next frame, in order
-            s.push_raw(data)
-        else:
-            s.store(index, np.frombuffer(data, s.dtype, s.count, 2).reshape(s.shape) * s.scale)
+        s = self.inputs.get(wire.name)
+        if s is not None:
+            s.receive(data)
 
-    def _promise(self, producer: str, bus: str, t_ns: int | None, wire: StreamWire | None = None,
-                 data: bytes | bytearray | None = None) -> None:
-        key = (producer, bus)
-        if key not in self._promise_ns:
-            return
-        if t_ns is None:  # a stream frame promises up to its last sample's time
-            assert wire is not None and data is not None  # internal: called by _on_stream
-            low = int.from_bytes(bytes(data[:2]), "little")
-            approx = self._promise_ns[key] // wire.period_ns
-            last = unwrap(low, approx) + wire.samples_per_frame - 1
-            t_ns = (last + (1 if wire.name in self._aligned else 0)) * wire.period_ns
-        if t_ns > self._promise_ns[key]:
-            self._promise_ns[key] = t_ns
+    def handle_event_frame(self, ef: EventFrame, data: bytes | bytearray) -> None:
+        """Hook: an event frame ``ef`` (control, conditions, heartbeat, fault) arrived.
 
-    def _on_event_frame(self, ef: EventFrame, data: bytes | bytearray) -> None:
+        The base decodes it, takes the promise it carries, ends its producer's streams on a
+        final heartbeat (STOPPED or FAULT), records faults and queues the events this node
+        consumes at ``stamp + latency``. Raise ``FrameError`` for a malformed frame.
+        Override to observe events; call ``super().handle_event_frame(ef, data)``.
+        """
         if ef.producer == self.name:
             return
         event = self._event_codecs[ef.name].decode(data)
@@ -352,7 +394,7 @@ class NodeRuntime(Inputs, Outputs):
             assert isinstance(event, Heartbeat)
             self._promise(ef.producer, ef.bus, stamp_ns)
             if event.state in (NodeState.STOPPED, NodeState.FAULT) and ef.producer not in self._ended:
-                self._producer_ended(ef.producer, stamp_ns, event.state)
+                self.end_producer(ef.producer, stamp_ns, event.state)
             return
         if ef.kind is EventKind.FAULT:
             assert isinstance(event, Fault)
@@ -364,24 +406,59 @@ class NodeRuntime(Inputs, Outputs):
             self._pending_events.sort()
         self._promise(ef.producer, ef.bus, stamp_ns)
 
-    def _producer_ended(self, producer: str, t_ns: int, state: NodeState) -> None:
+    def handle_error_frame(self, link: BusLink, msg: can.Message) -> None:
+        """Hook: the interface of ``link`` reported an error frame (``msg.is_error_frame``).
+
+        The base ignores it (it is counted in ``frames_received``); the real-time runtime
+        classifies it and notes bus-off.
+        """
+
+    def _frame_error(self, text: str) -> None:
+        if len(self.frame_errors) < 1000:
+            self.frame_errors.append(text)
+        if len(self.frame_errors) <= 10:
+            log.warning("%s: %s", self.name, text)
+
+    def _promise(self, producer: str, bus: str, t_ns: int | None, wire: StreamWire | None = None,
+                 data: bytes | bytearray | None = None) -> None:
+        key = (producer, bus)
+        if key not in self._promise_ns:
+            return
+        if t_ns is None:  # a stream frame promises up to its last sample's time
+            assert wire is not None and data is not None  # internal: called by handle_stream_frame
+            low = int.from_bytes(bytes(data[:2]), "little")
+            approx = self._promise_ns[key] // wire.period_ns
+            last = unwrap(low, approx) + wire.samples_per_frame - 1
+            t_ns = (last + (1 if wire.name in self._aligned else 0)) * wire.period_ns
+        if t_ns > self._promise_ns[key]:
+            self._promise_ns[key] = t_ns
+
+    # -- producers ending ------------------------------------------------------------------
+    def end_producer(self, producer: str, t_ns: int, state: NodeState) -> None:
+        """``producer`` ended at ``t_ns`` (its final heartbeat, or lost): its inputs hold their last value.
+
+        Raises :class:`NodeError` if one of its wires has samples missing that can no longer arrive.
+        """
         self._ended.add(producer)
         for s in self.inputs.values():
             if s.wire.producer == producer:
-                if s.future:
-                    # Frames after a gap arrived but the gap never filled: in virtual time that is a
-                    # lost frame, and holding the last value would be a silently wrong result.
-                    first_after = min(s.future)
+                try:
+                    s.end(t_ns)
+                except LostSamples as exc:
                     raise NodeError(
-                        f"{self.name}: {producer} ended, but wire {s.wire.name!r} lost samples {s.n} to "
-                        f"{first_after - 1} on the link (frames after them arrived): the run cannot be "
+                        f"{self.name}: {producer} ended, but wire {exc.wire!r} lost samples {exc.first} to "
+                        f"{exc.last} on the link (frames after them arrived): the run cannot be "
                         "reproduced; check the bus for dropped frames (hilbridge monitor) and rerun"
-                    )
-                s.end_ns = t_ns
+                    ) from None
         for key in self._promise_ns:
             if key[0] == producer:
                 self._promise_ns[key] = max(self._promise_ns[key], t_ns)
         self.note(t_ns, f"{producer} ended ({state.name})")
+
+    @property
+    def ended_producers(self) -> frozenset[str]:
+        """The producers whose streams have ended (final heartbeat, or declared lost)."""
+        return frozenset(self._ended)
 
     # -- advancing -------------------------------------------------------------------------
     def horizon_ns(self) -> tuple[int, str]:
@@ -398,7 +475,7 @@ class NodeRuntime(Inputs, Outputs):
             return h, f"wire {w.name!r} from {w.producer} (holding {limit.n} samples)", w.bus
         return h, "nothing", None
 
-    def _limit(self) -> tuple[int, InStream | None, tuple[str, str] | None]:
+    def _limit(self) -> tuple[int, InputStore | None, tuple[str, str] | None]:
         """(horizon, the input that sets it or None, the event promiser that sets it or None)."""
         h, limit, promiser = INF, None, None
         for s in self.inputs.values():
@@ -411,9 +488,15 @@ class NodeRuntime(Inputs, Outputs):
                 h, promiser = hp, key
         return h, limit, promiser
 
-    def _all_inputs_ended(self) -> bool:
+    def inputs_ended(self) -> bool:
+        """True if every producer this node reads from (streams or events) has ended."""
         producers = {s.wire.producer for s in self.inputs.values()} | {k[0] for k in self._promisers}
         return bool(producers) and producers <= self._ended
+
+    @property
+    def has_pending_events(self) -> bool:
+        """Events received and not yet applied to the device."""
+        return bool(self._pending_events)
 
     def advance_available(self) -> bool:
         """Advance the device as far as its inputs allow; True if it moved."""
@@ -421,27 +504,43 @@ class NodeRuntime(Inputs, Outputs):
             return False
         h = self._limit()[0]
         if h <= self.t_done_ns:
-            if self._all_inputs_ended() and not self._pending_events:
+            if self.inputs_ended() and not self._pending_events:
                 self.note(self.t_done_ns, "all inputs ended: stopping")
                 self.device.state = DeviceState.DONE
-                self._finish()
+                self.finish()
                 return True
             return False
-        moved = False
-        while self._pending_events and self._pending_events[0][0] < h and not self.device.finished:
-            t_eff, _, _frame, event = self._pending_events.pop(0)
-            if t_eff > self.t_done_ns:
-                self._advance_to(t_eff)
-            self.device.on_event(t_eff, event, self)
-            moved = True
+        moved = self.apply_events(h) > 0
         if not self.device.finished and h < INF:
-            self._advance_to(h)
+            self.advance_to(h)
             moved = True
         if self.device.finished:
-            self._finish()
+            self.finish()
         return moved
 
-    def _advance_to(self, t_ns: int) -> None:
+    def apply_events(self, before_ns: int) -> int:
+        """Apply every queued event due before ``before_ns``, in order; the number applied.
+
+        The device is advanced to each event's instant first. An event whose instant has
+        already passed (real time only) is applied at once and counted in ``late_events``.
+        """
+        pending = self._pending_events
+        applied = 0
+        while pending and pending[0][0] < before_ns and not self.device.finished:
+            t_eff, _, _frame, event = pending.pop(0)
+            if t_eff > self.t_done_ns:
+                self.advance_to(t_eff)
+            elif t_eff < self.t_done_ns:
+                self.late_events += 1
+            self.device.on_event(t_eff, event, self)
+            applied += 1
+        return applied
+
+    def advance_to(self, t_ns: int) -> None:
+        """Run the device to ``t_ns`` and send what it produced (frames, heartbeats that fell due).
+
+        Every output must then hold each sample with time < ``t_ns`` (a device contract).
+        """
         self.device.advance(t_ns, self, self)
         self.t_done_ns = t_ns
         batching = self._batching
@@ -482,7 +581,8 @@ class NodeRuntime(Inputs, Outputs):
         self._heartbeat(NodeState.RUNNING, self.t_done_ns)
         return True
 
-    def _finish(self) -> None:
+    def finish(self) -> None:
+        """End this node's streams: pad and send the last partial frames, send the final heartbeat (once)."""
         if self._finished_sent:
             return
         self._finished_sent = True
@@ -502,40 +602,40 @@ class NodeRuntime(Inputs, Outputs):
         self._flush(o)
 
     # -- loops -----------------------------------------------------------------------------
+    def link_of(self, bus: can.BusABC) -> BusLink:
+        """The :class:`BusLink` of one of this node's physical buses."""
+        for link in self.links:
+            if link.bus is bus:
+                return link
+        raise NodeError(f"{self.name}: bus {bus!r} is not one of this node's buses")
+
     def deliver(self, bus: can.BusABC, msg: can.Message) -> None:
         """Hand over a frame read from ``bus`` by someone else (the shared in-process scheduler)."""
-        self._handle(msg, self.table_of(bus))
+        self.receive(msg, self.link_of(bus))
 
     def ignored_ids(self, bus: can.BusABC) -> frozenset[int]:
         """Stream IDs on ``bus`` this node neither reads nor takes promises from.
 
         Handing such a frame over would only count it; a scheduler that fans frames out
-        itself may skip them (:func:`run_shared_bus`).
+        itself may skip them (:func:`bridge.runtime.schedulers.run_shared_bus`).
         """
         return frozenset(
-            cid for (cid, _ext), (_bus, item) in self.table_of(bus).items()
+            cid for (cid, _ext), (_bus, item) in self.link_of(bus).table.items()
             if isinstance(item, StreamWire) and item.name not in self.inputs and item.name not in self._promising_wires
         )
 
     def stream_wires(self, bus: can.BusABC) -> dict[int, StreamWire]:
         """Standard-ID stream wires on ``bus`` by frame ID (the fan-out's fast path)."""
-        return {cid: item for (cid, ext), (_bus, item) in self.table_of(bus).items()
+        return {cid: item for (cid, ext), (_bus, item) in self.link_of(bus).table.items()
                 if not ext and isinstance(item, StreamWire)}
-
-    def table_of(self, bus: can.BusABC) -> dict:
-        """The dispatch table (frame ID -> wire) of one of this node's physical buses."""
-        for b, table in self._physical:
-            if b is bus:
-                return table
-        raise NodeError(f"{self.name}: bus {bus!r} is not one of this node's buses")
 
     def poll(self, drain: bool = True) -> bool:
         """Drain every bus without blocking and advance; True if anything happened."""
-        self._run_soon()
+        self.run_soon_calls()
         got = 0
         if drain:
-            for bus, table in self._physical:
-                got += self._drain(bus, table)
+            for link in self.links:
+                got += self.drain(link)
         moved = self.advance_available()
         if not got and not moved:
             moved = self._null_message()
@@ -545,6 +645,7 @@ class NodeRuntime(Inputs, Outputs):
 
     @property
     def finished(self) -> bool:
+        """The device finished and this node's final frames and heartbeat went out."""
         return self.device.finished and self._finished_sent
 
     def waiting_for(self) -> str:
@@ -559,13 +660,10 @@ class NodeRuntime(Inputs, Outputs):
                 f"for {why}: is its producer running and on the same bus?"
             )
 
-    def _physical_of(self, bus_name: str | None) -> tuple[can.BusABC, dict]:
+    def _link_named(self, bus_name: str | None) -> BusLink:
         if bus_name is not None:
-            bus = self.buses[bus_name]
-            for b, table in self._physical:
-                if b is bus:
-                    return b, table
-        return self._physical[0]
+            return self.link_of(self.buses[bus_name])
+        return self.links[0]
 
     def peers(self) -> dict[str, set[str]]:
         """Bus name -> the other nodes that send something on it."""
@@ -586,7 +684,6 @@ class NodeRuntime(Inputs, Outputs):
         announce = [e for e in self.harness.events
                     if e.producer == self.name and e.kind is EventKind.HEARTBEAT and e.bus in self.buses]
         heard: set[tuple[str, str]] = set()
-        bus_names = {id(b): [n for n, x in self.buses.items() if x is b] for b, _ in self._physical}
         start = self.clock()
         next_announce = start
         while not wanted <= heard:
@@ -599,25 +696,25 @@ class NodeRuntime(Inputs, Outputs):
                 for e in announce:
                     self.send(e.name, Heartbeat(NodeState.BOOT, 0, 0, 0))
                 next_announce = now + announce_every_s
-            self._run_soon()  # a host link answers while the peers boot
-            for bus, table in self._physical:
-                msg = bus.recv(0.005)
+            self.run_soon_calls()  # a host link answers while the peers boot
+            for link in self.links:
+                msg = link.bus.recv(0.005)
                 while msg is not None:
-                    for name in bus_names[id(bus)]:
+                    for name in link.names:
                         src = producer_of.get((name, msg.arbitration_id))
                         if src is not None:
                             heard.add((src, name))
-                    self._handle(msg, table)
-                    msg = bus.recv(0.0)
+                    self.receive(msg, link)
+                    msg = link.bus.recv(0.0)
         # One more announcement so peers still in their barrier hear us on every bus.
         for e in announce:
             self.send(e.name, Heartbeat(NodeState.READY, 0, 0, 0))
 
     def run(self, progress: Callable[[int], None] | None = None, *, barrier: bool = True) -> None:
         """Run this node alone until its device finishes (one node per process)."""
-        for bus, _ in self._physical:  # the buses are ours alone: let them drop what we never read
-            if hasattr(bus, "ignore_ids"):
-                bus.ignore_ids(self.ignored_ids(bus))
+        for link in self.links:  # the buses are ours alone: let them drop what we never read
+            if hasattr(link.bus, "ignore_ids"):
+                link.bus.ignore_ids(self.ignored_ids(link.bus))
         if barrier:
             # peers may still be importing (slow in VMs): give them the input timeout
             self.boot_barrier(timeout_s=max(30.0, self.input_timeout_s))
@@ -630,8 +727,7 @@ class NodeRuntime(Inputs, Outputs):
                 continue
             # Starved: block on the bus that carries what we wait for.
             _, _, bus_name = self._horizon()
-            bus, table = self._physical_of(bus_name)
-            if self._drain(bus, table, timeout=0.005):
+            if self.drain(self._link_named(bus_name), timeout=0.005):
                 self._last_progress = self.clock()
             self.check_timeout()
 
@@ -648,11 +744,7 @@ class NodeRuntime(Inputs, Outputs):
             "frames_sent": self.frames_sent,
             "frames_received": self.frames_received,
             "frame_errors": len(self.frame_errors),
-            "inputs": {
-                k: {"samples": s.n, "frames": s.frames, "duplicates": s.duplicates, "reordered": s.reordered,
-                    "gaps_open": len(s.future)}
-                for k, s in self.inputs.items()
-            },
+            "inputs": {k: s.counts() for k, s in self.inputs.items()},
             "saturated_frames": {k: o.saturated for k, o in self.outputs.items()},
             "frames_by_bus": self.frames_by_bus(),
             "traffic": [[*k, v] for k, v in sorted(self.traffic.items())],

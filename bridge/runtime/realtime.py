@@ -63,21 +63,19 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from bridge.runtime.node import NodeError, NodeRuntime
+from bridge.runtime.node import BusLink, NodeError, NodeRuntime
 from bridge.runtime.os_rt import set_timer_slack, warm_up
-from bridge.runtime.streams import INF, append_samples
+from bridge.runtime.streams import ArrivalStamp, LatestValueStore, int_series
 from bridge.transports.reconnect import ReconnectingBus
 from firmware_sim.base import Device, DeviceState
-from protocols.counters import SampleCounter
 from protocols.frames import (
     SEVERITY_FATAL,
     Fault,
     FaultCode,
     NodeState,
-    StreamCodec,
     event_stamp_us,
 )
-from protocols.wires import EventKind, Harness, Node, StreamWire
+from protocols.wires import EventFrame, EventKind, Harness, Node, StreamWire
 
 log = logging.getLogger("hilbridge.realtime")
 
@@ -120,71 +118,6 @@ def percentiles_us(values: npt.ArrayLike) -> dict[str, float | None]:
     p50, p99 = np.percentile(a, [50, 99])
     return {"p50": round(float(p50) / 1e3, 1), "p99": round(float(p99) / 1e3, 1),
             "max": round(float(a.max()) / 1e3, 1)}
-
-
-def _series(a: array[int]) -> npt.NDArray[np.int64]:
-    return np.frombuffer(a, dtype=np.int64) if len(a) else np.zeros(0, dtype=np.int64)
-
-
-class _LatestStream:
-    """One input wire in real time: the samples received, the last value held over gaps.
-
-    Same attributes as the virtual-time store where :class:`NodeRuntime` reads them
-    (``wire``, ``n``, ``data``, ``frames``, ``duplicates``, ``reordered``, ``future``,
-    ``end_ns``), plus the sample counter and the arrival latencies.
-    """
-
-    def __init__(self, wire: StreamWire) -> None:
-        self.wire = wire
-        self.codec = StreamCodec(wire)
-        self.data = np.zeros((4096, len(wire.channels)))
-        self.n = 0
-        self.frames = 0
-        self.future: dict[int, npt.NDArray[np.float64]] = {}  # always empty: gaps are held over
-        self.end_ns: int | None = None
-        self.counter = SampleCounter()
-        self.latency_ns: array[int] = array("q")
-        self.stale_reads = 0
-        self.late_frames = 0  # arrived after a later frame: their samples were already held over
-        self.held_samples = 0  # samples never received, held at the last value
-        self.need = wire.payload_bytes
-        self.dtype = np.dtype(wire.dtype)
-        self.count = wire.samples_per_frame * len(wire.channels)
-        self.shape = (wire.samples_per_frame, len(wire.channels))
-        self.scale = float(self.codec.to_wire_values(np.ones(1))[0])
-
-    @property
-    def duplicates(self) -> int:
-        return self.counter.duplicated
-
-    @property
-    def reordered(self) -> int:
-        return self.counter.reordered
-
-    def horizon_ns(self) -> int:
-        return INF  # nothing waits in real time
-
-    def store(self, index: int, values: npt.NDArray[np.float64]) -> None:
-        self.frames += 1
-        if index < self.n:
-            self.late_frames += 1
-            return
-        if index > self.n:
-            gap = index - self.n
-            self._append(np.repeat(self.data[self.n][None, :], gap, axis=0))  # hold the last value
-            self.held_samples += gap
-        self._append(values)
-
-    def _append(self, values: npt.NDArray[np.float64]) -> None:
-        append_samples(self, values)
-
-    def read(self, idx: npt.NDArray[np.int64]) -> npt.NDArray[np.float64]:
-        """Values of samples ``idx``: zero before the first, the latest one for those not received."""
-        n = self.n
-        if idx.size and int(idx.max()) >= n:
-            self.stale_reads += int(np.count_nonzero(idx >= n))
-            idx = np.minimum(idx, n - 1)
-        return self.data[np.maximum(idx, -1) + 1]
 
 
 @dataclass
@@ -233,15 +166,20 @@ class RealtimeRuntime(NodeRuntime):
         clock_ns: Callable[[], int] = time.monotonic_ns,
         **kwargs: Any,
     ) -> None:
-        super().__init__(device, harness, buses, **kwargs)
+        self._arrival = ArrivalStamp()
+        self._latest: dict[str, LatestValueStore] = {}
+
+        def store(wire: StreamWire) -> LatestValueStore:
+            self._latest[wire.name] = LatestValueStore(wire, self._arrival)
+            return self._latest[wire.name]
+
+        super().__init__(device, harness, buses, input_store=store, **kwargs)
         if cycle_ns is not None and cycle_ns <= 0:
             raise NodeError(f"{self.name}: cycle must be > 0 ns, got {cycle_ns}")
         if heartbeat_misses < 1:
             raise NodeError(f"{self.name}: heartbeat_misses must be >= 1, got {heartbeat_misses}")
         if spin_ns < 0:
             raise NodeError(f"{self.name}: spin must be >= 0 ns, got {spin_ns}")
-        self._latest = {w.name: _LatestStream(w) for w in harness.inputs_of(self.name)}
-        self.inputs = self._latest  # type: ignore[assignment]  # same attributes where the base reads them
         self.epoch_ns = epoch_ns
         self.cycle_ns = cycle_ns or self.default_cycle_ns()
         self.spin_ns = spin_ns
@@ -250,7 +188,6 @@ class RealtimeRuntime(NodeRuntime):
         self.link_grace_ns = link_grace_ns
         self.max_duration_ns = None if max_duration_s is None else round(max_duration_s * 1e9)
         self._clock_ns = clock_ns
-        self._arrival_ns = 0
         # loop measurements (ns)
         self._jitter: array[int] = array("q")
         self._period: array[int] = array("q")
@@ -258,10 +195,8 @@ class RealtimeRuntime(NodeRuntime):
         self.overruns = 0
         self.skipped_deadlines = 0
         self.late_start_ns = 0
-        self.late_events = 0
         self.cycles = 0
         # links
-        self._bus_label = {id(t): "+".join(sorted({bn for bn, _ in t.values()}) or ["?"]) for _, t in self._physical}
         self.error_frames: dict[str, Counter[str]] = {}
         self.bus_off: Counter[str] = Counter()
         self._link_up_since: dict[str, int] = {}
@@ -278,8 +213,17 @@ class RealtimeRuntime(NodeRuntime):
         self._fault_cycle_done = False
         self.loop_cpu_s = 0.0
         self.loop_wall_s = 0.0
-        self._cycle_batching = [b for b, _ in self._physical if isinstance(b, ReconnectingBus)
-                                or (hasattr(b, "begin_batch") and hasattr(b, "end_batch"))]
+        self._cycle_batching = [x.bus for x in self.links if isinstance(x.bus, ReconnectingBus)
+                                or (hasattr(x.bus, "begin_batch") and hasattr(x.bus, "end_batch"))]
+
+    @property
+    def epoch_ns(self) -> int | None:
+        """``CLOCK_MONOTONIC`` ns of simulated t = 0 (None until it is known)."""
+        return self._arrival.epoch_ns
+
+    @epoch_ns.setter
+    def epoch_ns(self, value: int | None) -> None:
+        self._arrival.epoch_ns = value
 
     def default_cycle_ns(self) -> int:
         """Shortest frame period of the outputs (of the inputs for a pure consumer), at least
@@ -289,48 +233,20 @@ class RealtimeRuntime(NodeRuntime):
             return MIN_CYCLE_NS
         return max(MIN_CYCLE_NS, min(w.period_ns * w.samples_per_frame for w in wires))
 
-    # -- inputs: latest value -------------------------------------------------------------
-    def sample(self, wire: str, t_ns: npt.ArrayLike) -> npt.NDArray[np.float64]:
-        s = self._latest[wire]
-        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
-        return s.read((t - s.wire.latency_ns) // s.wire.period_ns)
-
-    def at(self, wire: str, t_ns: int) -> npt.NDArray[np.float64]:
-        s = self._latest[wire]
-        idx = (t_ns - s.wire.latency_ns) // s.wire.period_ns
-        if idx >= s.n:
-            s.stale_reads += 1
-            idx = s.n - 1
-        return s.data[max(idx, -1) + 1].copy()
-
-    def _on_stream(self, wire: StreamWire, data: bytes | bytearray) -> None:
-        s = self._latest.get(wire.name)
-        if s is None:
-            return
-        if len(data) < s.need:
-            s.codec.decode(data)  # raises FrameError naming the wire and the lengths
-        index = s.counter.accept(data[0] | (data[1] << 8), wire.samples_per_frame)
-        if self.epoch_ns is not None:
-            s.latency_ns.append(self._arrival_ns - self.epoch_ns - index * wire.period_ns)
-        values = np.frombuffer(data, s.dtype, s.count, 2).reshape(s.shape) * s.scale
-        s.store(index, values)
-
-    def _on_event_frame(self, ef: Any, data: bytes | bytearray) -> None:
-        if ef.kind is EventKind.HEARTBEAT and ef.producer in self._watch and ef.bus == self._watch[ef.producer].bus:
-            w = self._watch[ef.producer]
+    # -- the frame hooks --------------------------------------------------------------------
+    def handle_event_frame(self, ef: EventFrame, data: bytes | bytearray) -> None:
+        """Heartbeats of watched peers are timed on arrival; then as in virtual time."""
+        w = self._watch.get(ef.producer)
+        if ef.kind is EventKind.HEARTBEAT and w is not None and ef.bus == w.bus:
+            arrival = self._arrival.ns
             if w.last_ns is not None:
-                w.max_silence_ns = max(w.max_silence_ns, self._arrival_ns - w.last_ns)
-            w.last_ns = self._arrival_ns
-        super()._on_event_frame(ef, data)
+                w.max_silence_ns = max(w.max_silence_ns, arrival - w.last_ns)
+            w.last_ns = arrival
+        super().handle_event_frame(ef, data)
 
-    def _handle(self, msg: can.Message, table: dict) -> None:
-        if msg.is_error_frame:
-            self.frames_received += 1
-            self._error_frame(self._bus_label.get(id(table), "?"), msg)
-            return
-        super()._handle(msg, table)
-
-    def _error_frame(self, bus: str, msg: can.Message) -> None:
+    def handle_error_frame(self, link: BusLink, msg: can.Message) -> None:
+        """Classify an interface's error frame (Linux ``can/error.h`` classes); note bus-off."""
+        bus = link.label
         cls = msg.arbitration_id & 0x1FFFFFFF
         names = [n for bit, n in ERROR_CLASSES.items() if cls & bit] or [f"class 0x{cls:X}"]
         if cls & 0x004 and len(msg.data) > 1:
@@ -347,7 +263,7 @@ class RealtimeRuntime(NodeRuntime):
             self.note(self.t_done_ns, f"bus {bus}: error frame ({', '.join(names)}) from the interface")
 
     # -- receiving ------------------------------------------------------------------------
-    def _receive(self, bus: can.BusABC, table: dict, timeout: float) -> int:
+    def _receive(self, link: BusLink, timeout: float) -> int:
         """Read everything ``bus`` holds; a frame's arrival is its receive stamp if that is wall-clock time.
 
         The hub stamps each frame with the time it received it (the instant it was on the
@@ -359,21 +275,23 @@ class RealtimeRuntime(NodeRuntime):
         got = 0
         now_ns = self._clock_ns()
         wall_minus_mono = time.time() - now_ns / 1e9
+        arrival = self._arrival
+        bus = link.bus
         try:
             msg = bus.recv(timeout)
             while msg is not None:
                 stamp = msg.timestamp - wall_minus_mono  # monotonic seconds
                 mono = round(stamp * 1e9)
-                self._arrival_ns = mono if abs(mono - now_ns) < 5_000_000_000 else self._clock_ns()
+                arrival.ns = mono if abs(mono - now_ns) < 5_000_000_000 else self._clock_ns()
                 got += 1
-                self._handle(msg, table)
+                self.receive(msg, link)
                 msg = bus.recv(0.0)
         except can.CanError as exc:
-            raise NodeError(f"{self.name}: bus {self._bus_label.get(id(table), '?')} failed: {exc}") from exc
+            raise NodeError(f"{self.name}: bus {link.label} failed: {exc}") from exc
         return got
 
     def _drain_all(self) -> int:
-        return sum(self._receive(bus, table, 0.0) for bus, table in self._physical)
+        return sum(self._receive(link, 0.0) for link in self.links)
 
     def _wait_until(self, deadline_ns: int) -> None:
         """Sleep until ``spin_ns`` before ``deadline_ns``, then spin on the clock.
@@ -401,9 +319,9 @@ class RealtimeRuntime(NodeRuntime):
     def _fds(self) -> list[int] | None:
         """The buses' file descriptors, or None if one has none (python-can virtual, a link down)."""
         fds: list[int] = []
-        for bus, _ in self._physical:
+        for link in self.links:
             try:
-                fd = int(bus.fileno())
+                fd = int(link.bus.fileno())
             except (NotImplementedError, AttributeError, OSError, ValueError):
                 return None
             if fd < 0:
@@ -419,22 +337,23 @@ class RealtimeRuntime(NodeRuntime):
                 readable, _, _ = select.select(fds, [], [], timeout_s)
             except (OSError, ValueError, InterruptedError):
                 return
-            for i, (bus, table) in enumerate(self._physical):
+            for i, link in enumerate(self.links):
                 if fds[i] in readable:
-                    self._receive(bus, table, 0.0)
+                    self._receive(link, 0.0)
             return
-        share = timeout_s / len(self._physical)
-        for bus, table in self._physical:
-            if self._receive(bus, table, share):
+        share = timeout_s / len(self.links)
+        for link in self.links:
+            if self._receive(link, share):
                 return
 
     # -- links and heartbeats -------------------------------------------------------------
     def _check_links(self, now_ns: int) -> None:
-        for bus, table in self._physical:
+        for link in self.links:
+            bus = link.bus
             outages = getattr(bus, "outages", None)
             if outages is None:
                 continue
-            label = self._bus_label.get(id(table), "?")
+            label = link.label
             seen = self._outages_seen.get(id(bus), 0)
             for o in outages[seen:]:
                 self.note(self.t_done_ns, f"bus {label}: link down ({o.reason})")
@@ -450,7 +369,7 @@ class RealtimeRuntime(NodeRuntime):
                                          "gap_ms": round(gap_ms, 1), "sends_dropped": o.sends_dropped,
                                          "reason": o.reason})
             up = getattr(bus, "up_since_ns", None)
-            for name in label.split("+"):
+            for name in link.names:
                 if up is None:
                     self._link_up_since[name] = 0
                 elif up < 0:
@@ -460,7 +379,7 @@ class RealtimeRuntime(NodeRuntime):
 
     def _check_heartbeats(self, now_ns: int) -> None:
         for peer, w in self._watch.items():
-            if w.last_ns is None or peer in self._ended or peer in self.lost_peers:
+            if w.last_ns is None or peer in self.ended_producers or peer in self.lost_peers:
                 continue
             up = self._link_up_since.get(w.bus, 0)
             if up < 0:
@@ -479,12 +398,12 @@ class RealtimeRuntime(NodeRuntime):
                      f"(> {self.heartbeat_misses} x {w.period_ns / 1e6:g} ms): FAULT")
         fault = Fault(FaultCode.HEARTBEAT_LOST, node_number(peer), SEVERITY_FATAL, event_stamp_us(t))
         frame = f"fault_{self.name}"
-        if frame in self._event_codecs:
+        if self.produces(frame):
             self.send(frame, fault)
             self.faults_sent.append({"frame": frame, "code": "HEARTBEAT_LOST", "peer": peer, "t_s": t / 1e9,
                                      "silent_ms": round(silent_ms, 1)})
         self.device.on_event(t, fault, self)
-        self._producer_ended(peer, t, NodeState.FAULT)
+        self.end_producer(peer, t, NodeState.FAULT)
 
     # -- the loop -------------------------------------------------------------------------
     def _begin_batch(self) -> None:
@@ -501,26 +420,19 @@ class RealtimeRuntime(NodeRuntime):
 
     def _step(self, t_target: int) -> None:
         """Apply the events that are due and advance the device to ``t_target``."""
-        self._run_soon()
-        pending = self._pending_events
-        while pending and pending[0][0] < t_target and not self.device.finished:
-            t_eff, _, _frame, event = pending.pop(0)
-            if t_eff > self.t_done_ns:
-                self._advance_to(t_eff)
-            elif t_eff < self.t_done_ns:
-                self.late_events += 1
-            self.device.on_event(t_eff, event, self)
+        self.run_soon_calls()
+        self.apply_events(t_target)
         if not self.device.finished:
-            self._advance_to(t_target)
+            self.advance_to(t_target)
         elif self.device.state is DeviceState.FAULT and not self._fault_cycle_done:
             self._fault_cycle_done = True  # one more cycle: the outputs of the fault state go out
-            self._advance_to(max(t_target, self.t_done_ns + 1))
+            self.advance_to(max(t_target, self.t_done_ns + 1))
 
     def _should_stop(self) -> bool:
         if self.device.finished:
             self.stop_reason = f"device {self.device.state.value}"
             return True
-        if self._all_inputs_ended() and not self._pending_events:
+        if self.inputs_ended() and not self.has_pending_events:
             self.note(self.t_done_ns, "all inputs ended or lost: stopping")
             self.device.state = DeviceState.DONE
             self.stop_reason = "inputs ended"
@@ -585,7 +497,7 @@ class RealtimeRuntime(NodeRuntime):
             gc.unfreeze()
             self.loop_cpu_s = time.process_time() - cpu0
             self.loop_wall_s = (clock() - wall0) / 1e9
-        self._finish()
+        self.finish()
 
     # -- results --------------------------------------------------------------------------
     def realtime_stats(self) -> dict[str, Any]:
@@ -597,7 +509,7 @@ class RealtimeRuntime(NodeRuntime):
             links[name] = {
                 "from": s.wire.producer,
                 "frames": s.frames,
-                "latency_us": percentiles_us(_series(s.latency_ns)),
+                "latency_us": percentiles_us(s.latencies_ns()),
                 "model_latency_us": round(s.wire.latency_ns / 1e3, 1),
                 "lost_samples": c.lost,
                 "lost_frames": c.lost // spf,
@@ -610,9 +522,9 @@ class RealtimeRuntime(NodeRuntime):
             "cycle_us": round(self.cycle_ns / 1e3, 3),
             "cycles": self.cycles,
             "late_start_ms": round(self.late_start_ns / 1e6, 3),
-            "period_us": percentiles_us(_series(self._period)),
-            "jitter_us": percentiles_us(_series(self._jitter)),
-            "work_us": percentiles_us(_series(self._work)),
+            "period_us": percentiles_us(int_series(self._period)),
+            "jitter_us": percentiles_us(int_series(self._jitter)),
+            "work_us": percentiles_us(int_series(self._work)),
             "overruns": self.overruns,
             "skipped_deadlines": self.skipped_deadlines,
             "cpu_percent": round(100 * self.loop_cpu_s / self.loop_wall_s, 1) if self.loop_wall_s else None,

@@ -76,7 +76,7 @@ def run_shared_bus(
             for item in harness.on_bus(name):
                 ids[item.can_id] = item.producer
     # each node gets the frames it reads (or that carry promises to it), events and unknown IDs
-    listeners = {id(b): [(n, n.table_of(b), n.ignored_ids(b), n.stream_wires(b)) for n in nodes
+    listeners = {id(b): [(n, n.link_of(b), n.ignored_ids(b), n.stream_wires(b)) for n in nodes
                          if any(x is b for x in n.buses.values())] for b in buses}
     order = dataflow_order(nodes, harness)
 
@@ -106,15 +106,14 @@ def run_shared_bus(
                 src = ids.get(msg.arbitration_id)
                 cid = msg.arbitration_id
                 plain = not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame)
-                for n, table, ignored, streams in lst:
-                    if cid in ignored or n.name == src or (n._finished_sent and n.device.finished):
+                for n, link, ignored, streams in lst:
+                    if cid in ignored or n.name == src or n.finished:
                         continue
                     wire = streams.get(cid) if plain and n.on_frame is None else None
                     if wire is None:
-                        n._handle(msg, table)
-                        continue
-                    n.frames_received += 1  # _handle's path for a plain stream frame, without its lookups
-                    n._stream_frame(wire, msg.data)
+                        n.receive(msg, link)
+                    else:  # a plain stream frame: receive()'s path without its lookups
+                        n.deliver_stream(wire, msg.data)
         return got
 
     def step() -> bool:

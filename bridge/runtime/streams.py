@@ -1,17 +1,37 @@
-"""A node's input and output streams: samples stored at their instants, frames packed behind a sample index."""
+"""A node's input and output streams: samples stored at their instants, frames packed behind a sample index.
+
+Input stores
+------------
+Every input wire of a node has one *input store*: it files the wire's stream frames as they
+arrive and answers the device's reads. The node runtime (:class:`bridge.runtime.node.NodeRuntime`)
+talks to a store only through the :class:`InputStore` protocol and takes the store class as a
+parameter, so a runtime with other input semantics is a different store, not a subclass that
+reaches into the runtime. Two stores exist:
+
+* :class:`InStream` (virtual time): samples are held exactly, contiguous from index 0; a
+  device reads sample ``floor((t − latency)/T)`` and never past what is held (the runtime
+  only advances it that far), out-of-order frames wait in ``future`` until the gap fills.
+* :class:`LatestValueStore` (real time): the same index rule, but a sample not yet received
+  reads as the latest one that was (a real D/A-to-A/D wire), gaps are held over with the
+  last value, late frames are dropped, and each frame's link latency is measured.
+
+Both keep ``data[0]`` as the value before the first sample (zero) and sample k at ``data[k + 1]``.
+"""
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import can
 import numpy as np
 import numpy.typing as npt
 
-from protocols.frames import (
-    StreamCodec,
-)
+from firmware_sim.base import ArrayF
+from protocols.counters import SampleCounter
+from protocols.errors import HilbridgeError
+from protocols.frames import StreamCodec
 from protocols.wires import INDEX_HEADER_BYTES, StreamWire
 
 INF = 1 << 62
@@ -61,53 +81,118 @@ class WireMessage(can.Message):
         return m
 
 
-def append_samples(store: Any, values: npt.NDArray[np.float64]) -> None:
-    """Append samples to a stream store (``data``, ``n``), growing it geometrically.
+class StreamReadError(HilbridgeError, RuntimeError):
+    """A device read an input past what the virtual-time store holds (a device bug)."""
 
-    ``data[0]`` is the value before the first sample (zero); sample k lives at ``data[k + 1]``.
-    Shared by the virtual-time and the real-time input stores.
+
+class LostSamples(HilbridgeError, RuntimeError):
+    """A producer ended while samples of its wire were missing (frames after them arrived)."""
+
+    def __init__(self, wire: str, first: int, last: int) -> None:
+        super().__init__(f"wire {wire!r} lost samples {first} to {last} on the link")
+        self.wire, self.first, self.last = wire, first, last
+
+
+class InputStore(Protocol):
+    """What the node runtime needs of one input wire's store.
+
+    ``wire`` is the wire, ``n`` the number of samples held (0..n−1), ``frames`` the frames
+    filed, ``end_ns`` the producer's end (None while it runs).
     """
-    k = len(values)
-    n = store.n
-    if n + k + 1 > len(store.data):
-        grown = np.zeros((max(2 * len(store.data), n + k + 1), store.data.shape[1]))
-        grown[: n + 1] = store.data[: n + 1]
-        store.data = grown
-    store.data[n + 1 : n + k + 1] = values
-    store.n = n + k
-
-
-@dataclass
-class InStream:
-    """Received samples of one input wire, contiguous from index 0."""
 
     wire: StreamWire
-    codec: StreamCodec
-    data: npt.NDArray[np.float64]
-    n: int = 0  # samples 0..n-1 are held
-    future: dict[int, npt.NDArray[np.float64]] = field(default_factory=dict)
-    duplicates: int = 0
-    reordered: int = 0
-    frames: int = 0
-    end_ns: int | None = None  # producer finished: hold the last value until end_ns + latency
+    n: int
+    frames: int
+    end_ns: int | None
 
-    def __post_init__(self) -> None:
-        w = self.wire
-        self.need = w.payload_bytes
-        self.dtype = np.dtype(w.dtype)
-        self.count = w.samples_per_frame * len(w.channels)
-        self.shape = (w.samples_per_frame, len(w.channels))
+    def receive(self, data: bytes | bytearray) -> None:
+        """File one stream frame (index header + payload); raise ``FrameError`` if malformed."""
+
+    def horizon_ns(self) -> int:
+        """Device ticks with t < horizon can be computed from what is held (INF: never wait)."""
+
+    def sample(self, t_ns: npt.ArrayLike) -> ArrayF:
+        """Values at the instants ``t_ns`` (int ns), shape (len(t_ns), channels)."""
+
+    def at(self, t_ns: int) -> ArrayF:
+        """Values at one instant, shape (channels,) (a copy)."""
+
+    def end(self, t_ns: int) -> None:
+        """The producer ended at ``t_ns``: hold the last value from then on.
+
+        Raises :class:`LostSamples` if samples that can never arrive now are missing.
+        """
+
+    def counts(self) -> dict[str, int]:
+        """Samples, frames, duplicates, reordered and gaps_open, for the node's statistics."""
+
+
+class SampleBuffer:
+    """Samples of one wire by index: ``data[0]`` is the value before sample 0, sample k is ``data[k + 1]``.
+
+    Grows geometrically; ``n`` samples are held.
+    """
+
+    def __init__(self, wire: StreamWire) -> None:
+        self.wire = wire
+        self.codec = StreamCodec(wire)
+        self.data: ArrayF = np.zeros((4096, len(wire.channels)))
+        self.n = 0
+        self.frames = 0
+        self.end_ns: int | None = None
+        self.need = wire.payload_bytes
+        self.dtype = np.dtype(wire.dtype)
+        self.count = wire.samples_per_frame * len(wire.channels)
+        self.shape = (wire.samples_per_frame, len(wire.channels))
+        self.period_ns = wire.period_ns
+        self.latency_ns = wire.latency_ns
         # counts -> what is on the wire: volts for analog, counts otherwise
         self.scale = float(self.codec.to_wire_values(np.ones(1))[0])
+
+    def _reserve(self, n_total: int) -> None:
+        """Room for samples 0..n_total−1 (keeps the held ones)."""
+        if n_total + 1 > len(self.data):
+            grown = np.zeros((max(2 * len(self.data), n_total + 1), self.data.shape[1]))
+            grown[: self.n + 1] = self.data[: self.n + 1]
+            self.data = grown
+
+    def _append(self, values: ArrayF) -> None:
+        k = len(values)
+        self._reserve(self.n + k)
+        self.data[self.n + 1 : self.n + k + 1] = values
+        self.n += k
+
+    def _values(self, data: bytes | bytearray) -> ArrayF:
+        """One frame's samples in wire units (volts or counts)."""
+        return np.frombuffer(data, self.dtype, self.count, INDEX_HEADER_BYTES).reshape(self.shape) * self.scale
+
+
+class InStream(SampleBuffer):
+    """Virtual time: received samples of one input wire, contiguous from index 0."""
+
+    def __init__(self, wire: StreamWire) -> None:
+        super().__init__(wire)
+        self.future: dict[int, ArrayF] = {}
+        self.duplicates = 0
+        self.reordered = 0
         # Frames that arrived in order are kept as bytes and decoded together when a device
         # reads (one numpy decode per read instead of one per frame); n counts them already.
         self.raw: list[bytes | bytearray] = []
 
-    def push_raw(self, data: bytes | bytearray) -> None:
-        """The next frame, in order: hold its payload undecoded."""
-        self.frames += 1
-        self.raw.append(data[INDEX_HEADER_BYTES:self.need])
-        self.n += self.shape[0]
+    # -- filing ------------------------------------------------------------------------------
+    def receive(self, data: bytes | bytearray) -> None:
+        if len(data) < self.need:
+            self.codec.decode(data)  # raises FrameError naming the wire and the lengths
+        # unwrap(low, n) inlined: this runs for every frame
+        n = self.n
+        delta = ((data[0] | (data[1] << 8)) - n) & 0xFFFF
+        index = n + (delta - 0x10000 if delta >= 0x8000 else delta)
+        if index == n and not self.future:  # the usual case: the next frame, in order
+            self.frames += 1
+            self.raw.append(data[INDEX_HEADER_BYTES:self.need])
+            self.n = n + self.shape[0]
+        else:
+            self.store(index, self._values(data))
 
     def materialize(self) -> None:
         """Decode the held payloads into ``data`` (the last len(raw) frames' samples, up to n − 1)."""
@@ -124,13 +209,8 @@ class InStream:
         np.multiply(np.frombuffer(body, self.dtype).reshape(k, self.shape[1]), self.scale,
                     out=self.data[n0 + 1 : self.n + 1])
 
-    def horizon_ns(self) -> int:
-        """Device ticks with t < horizon can be computed from what is held."""
-        if self.end_ns is not None:
-            return max(self.n * self.wire.period_ns, self.end_ns) + self.wire.latency_ns
-        return self.n * self.wire.period_ns + self.wire.latency_ns
-
-    def store(self, index: int, values: npt.NDArray[np.float64]) -> None:
+    def store(self, index: int, values: ArrayF) -> None:
+        """File the samples of a frame whose first sample is ``index`` (any order)."""
         if self.raw:
             self.materialize()
         self.frames += 1
@@ -148,8 +228,141 @@ class InStream:
         while self.n in self.future:
             self._append(self.future.pop(self.n))
 
-    def _append(self, values: npt.NDArray[np.float64]) -> None:
-        append_samples(self, values)
+    # -- reading -----------------------------------------------------------------------------
+    def horizon_ns(self) -> int:
+        if self.end_ns is not None:
+            return max(self.n * self.period_ns, self.end_ns) + self.latency_ns
+        return self.n * self.period_ns + self.latency_ns
+
+    def sample(self, t_ns: npt.ArrayLike) -> ArrayF:
+        if self.raw:
+            self.materialize()
+        # row of sample floor((t − latency)/T) in data, which holds the value before sample 0
+        # in row 0: floor((t − latency + T)/T), clamped at 0
+        row = (np.asarray(t_ns, dtype=np.int64) + (self.period_ns - self.latency_ns)) // self.period_ns
+        if row.size and int(row.max()) > self.n:
+            if self.end_ns is None:
+                raise StreamReadError(
+                    f"device read {self.wire.name!r} at t={int(np.max(t_ns))} ns, sample {int(row.max()) - 1}, "
+                    f"but only {self.n} samples are held (device read past t_end: a device bug)")
+            np.minimum(row, self.n, out=row)
+        np.maximum(row, 0, out=row)
+        return self.data.take(row, axis=0)
+
+    def at(self, t_ns: int) -> ArrayF:
+        if self.raw:
+            self.materialize()
+        idx = (t_ns - self.latency_ns) // self.period_ns
+        if idx >= self.n:
+            if self.end_ns is None:
+                raise StreamReadError(f"device read {self.wire.name!r} at t={t_ns} ns, sample {idx}, but only "
+                                      f"{self.n} samples are held (device read past t_end: a device bug)")
+            idx = self.n - 1
+        return self.data[max(idx, -1) + 1].copy()
+
+    # -- the end -----------------------------------------------------------------------------
+    def end(self, t_ns: int) -> None:
+        if self.future:
+            # Frames after a gap arrived but the gap never filled: in virtual time that is a
+            # lost frame, and holding the last value would be a silently wrong result.
+            raise LostSamples(self.wire.name, self.n, min(self.future) - 1)
+        self.end_ns = t_ns
+
+    def counts(self) -> dict[str, int]:
+        return {"samples": self.n, "frames": self.frames, "duplicates": self.duplicates,
+                "reordered": self.reordered, "gaps_open": len(self.future)}
+
+
+@dataclass
+class ArrivalStamp:
+    """When the frame being filed arrived (``CLOCK_MONOTONIC`` ns), and the run's epoch (None before it is known).
+
+    Owned by the real-time runtime, which sets ``ns`` before it hands a frame over; read
+    by its :class:`LatestValueStore` s to measure each frame's link latency.
+    """
+
+    ns: int = 0
+    epoch_ns: int | None = None
+
+
+def int_series(a: array[int]) -> npt.NDArray[np.int64]:
+    """An ``array('q')`` of measurements as an int64 array (a view, no copy)."""
+    return np.frombuffer(a, dtype=np.int64) if len(a) else np.zeros(0, dtype=np.int64)
+
+
+class LatestValueStore(SampleBuffer):
+    """Real time: one input wire's received samples, the last value held over gaps and for samples not yet received."""
+
+    def __init__(self, wire: StreamWire, arrival: ArrivalStamp) -> None:
+        super().__init__(wire)
+        self.arrival = arrival
+        self.counter = SampleCounter()
+        self.latency_ns_series: array[int] = array("q")
+        self.stale_reads = 0
+        self.late_frames = 0  # arrived after a later frame: their samples were already held over
+        self.held_samples = 0  # samples never received, held at the last value
+
+    @property
+    def duplicates(self) -> int:
+        return self.counter.duplicated
+
+    @property
+    def reordered(self) -> int:
+        return self.counter.reordered
+
+    def receive(self, data: bytes | bytearray) -> None:
+        if len(data) < self.need:
+            self.codec.decode(data)  # raises FrameError naming the wire and the lengths
+        index = self.counter.accept(data[0] | (data[1] << 8), self.shape[0])
+        epoch = self.arrival.epoch_ns
+        if epoch is not None:
+            self.latency_ns_series.append(self.arrival.ns - epoch - index * self.period_ns)
+        self.store(index, self._values(data))
+
+    def store(self, index: int, values: ArrayF) -> None:
+        """File the samples of a frame whose first sample is ``index``: hold gaps, drop late frames."""
+        self.frames += 1
+        if index < self.n:
+            self.late_frames += 1
+            return
+        if index > self.n:
+            gap = index - self.n
+            self._append(np.repeat(self.data[self.n][None, :], gap, axis=0))  # hold the last value
+            self.held_samples += gap
+        self._append(values)
+
+    def horizon_ns(self) -> int:
+        return INF  # nothing waits in real time
+
+    def read(self, idx: npt.NDArray[np.int64]) -> ArrayF:
+        """Values of samples ``idx``: zero before the first, the latest one for those not received."""
+        n = self.n
+        if idx.size and int(idx.max()) >= n:
+            self.stale_reads += int(np.count_nonzero(idx >= n))
+            idx = np.minimum(idx, n - 1)
+        return self.data[np.maximum(idx, -1) + 1]
+
+    def sample(self, t_ns: npt.ArrayLike) -> ArrayF:
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        return self.read((t - self.latency_ns) // self.period_ns)
+
+    def at(self, t_ns: int) -> ArrayF:
+        idx = (t_ns - self.latency_ns) // self.period_ns
+        if idx >= self.n:
+            self.stale_reads += 1
+            idx = self.n - 1
+        return self.data[max(idx, -1) + 1].copy()
+
+    def end(self, t_ns: int) -> None:
+        self.end_ns = t_ns  # gaps are already held over
+
+    def counts(self) -> dict[str, int]:
+        return {"samples": self.n, "frames": self.frames, "duplicates": self.duplicates,
+                "reordered": self.reordered, "gaps_open": 0}
+
+    def latencies_ns(self) -> npt.NDArray[np.int64]:
+        """Link latency of every frame filed after the epoch: arrival − (epoch + first sample · T), ns."""
+        return int_series(self.latency_ns_series)
 
 
 @dataclass
