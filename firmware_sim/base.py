@@ -240,6 +240,9 @@ class Device(ABC):
     PARAMS: ClassVar[tuple[Param, ...]] = ()
     #: the device's stream pins (checked against the harness once, in ``__init__``)
     PINS: ClassVar[tuple[Pin, ...]] = ()
+    #: Why the device latched FAULT, in words ("" while it has not): set where a device faults,
+    #: reported by the runtime when the run ends (``hilbridge run`` then exits non-zero).
+    fault_text: str = ""
 
     def __init__(self, params: Params, harness: Harness) -> None:
         check_pins(self.name, self.PINS, harness)

@@ -367,6 +367,8 @@ class CascadeController(Device):
         self.theta_prev = theta
         if halted and t_ns >= self.halted_at_ns + self.halt_hold_ns:  # type: ignore[operator]
             self.state = DeviceState.FAULT
+            self.fault_text = (f"failsafe trip: a drive reported OVERLOAD (static torque above M_st,max) at "
+                               f"{self.halted_at_ns / 1e9:.4f} s; every axis halted")  # type: ignore[operator]
         elif t_ns + self.period_ns >= self.t_stop_ns:
             self.state = DeviceState.DONE
         return out

@@ -23,6 +23,7 @@ from bridge.rig.hardware import split_config
 from bridge.rig.orchestrate import node_command, run_rig
 from bridge.runtime.epoch import EpochGate, read_epoch
 from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime
+from bridge.runtime.results import EXIT_FAULT
 from bridge.runtime.streams import ArrivalStamp, LatestValueStore
 from bridge.transports.busmap import Transport, hub_map
 from bridge.transports.hub import HubServer
@@ -126,13 +127,15 @@ def _wait_wall(t_ns: int) -> None:
         time.sleep(0.005)
 
 
-def _finish(procs: dict[str, subprocess.Popen[str]], wd: Path, skip: tuple[str, ...] = ()) -> dict[str, dict]:
+def _finish(procs: dict[str, subprocess.Popen[str]], wd: Path, skip: tuple[str, ...] = (),
+            faulted: tuple[str, ...] = ()) -> dict[str, dict]:
+    """Wait for the nodes; those in ``faulted`` must exit EXIT_FAULT (the run ended in a fault), the others 0."""
     stats = {}
     for n, p in procs.items():
         code = p.wait(60)
         if n in skip:
             continue
-        assert code == 0, (wd / f"{n}.stderr").read_text()[-3000:]
+        assert code == (EXIT_FAULT if n in faulted else 0), (wd / f"{n}.stderr").read_text()[-3000:]
         stats[n] = json.loads((wd / f"{n}.json").read_text())
     return stats
 
@@ -149,7 +152,7 @@ def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_
             _wait_wall(epoch + 600_000_000)
             procs["daq"].kill()  # SIGKILL: no final heartbeat, the link just goes quiet
             kill_wall_s = time.time()
-            stats = _finish(procs, tmp_path, skip=("daq",))
+            stats = _finish(procs, tmp_path, skip=("daq",), faulted=("pmac", "machine"))
         finally:
             for p in procs.values():
                 if p.poll() is None:
@@ -179,6 +182,11 @@ def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_
     assert "state" in LOG_COLUMNS
     notes = " ".join(t for _, t in pmac["notes"])
     assert "heartbeat of daq lost" in notes and "all axes killed" in notes
+    # and it is loud: the fault in words on stderr, and in the statistics the summary reads
+    err = (tmp_path / "pmac.stderr").read_text()
+    assert "the run ended in a fault: heartbeat of daq lost after" in err
+    assert "the run ended in a fault: FAULT: fatal fault 0x1005" in err
+    assert {f["kind"] for f in pmac["faults"]} >= {"heartbeat", "device"}
     # the machine heard the PMAC's fault and stopped; nothing was lost on the links that lived
     assert stats["machine"]["realtime"]["stop_reason"] == "inputs ended"
     for node in ("pmac", "machine"):

@@ -12,7 +12,6 @@ Plots (each with units and a legend):
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from bridge.analysis.groove import RunData
+from bridge.runtime.results import json_text
 
 STYLE: dict[str, Any] = {"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 9, "legend.fontsize": 8}
 
@@ -150,7 +150,7 @@ def write_report(out: Path, experiment: Any, rig: Any, run: Any, summary: Mappin
         plot_forces(out / "forces_detail.png", d, title, window_s=(mid, mid + 0.03))
     if d.bus_load:
         plot_busload(out / "busload.png", d, {b.name: b.ceiling for b in rig.harness.buses})
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    (out / "summary.json").write_text(json_text(summary) + "\n")
     md = [f"# {title}", "", "| quantity | value |", "|---|---|"]
     for k, v in summary.items():
         if isinstance(v, dict | list):

@@ -42,7 +42,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_node(args: argparse.Namespace) -> int:
-    from bridge.rig.node_process import save_node_output
+    from bridge.rig.node_process import report_faults, save_node_output
     from bridge.runtime.node import NodeRuntime
     from bridge.transports.virtual import shutdown_all
 
@@ -126,4 +126,4 @@ def cmd_node(args: argparse.Namespace) -> int:
         save_node_output(args.out, rt)
     print(f"{args.device}: done at t = {rt.t_done_ns / 1e9:.6f} s, {rt.frames_sent} frames sent, "
           f"{rt.frames_received} received", file=sys.stderr)
-    return 0
+    return report_faults(rt)

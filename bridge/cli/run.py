@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
+import sys
 from pathlib import Path
 
 from bridge.cli.common import add_param_args, add_run_args, fail
 from bridge.experiments.registry import EXPERIMENTS, Compensation
 from bridge.rig.config import parse_sets
+from bridge.runtime.results import EXIT_FAULT, RunError, json_text
 from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError
 
@@ -63,9 +64,17 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     except (ParamError, ValueError) as exc:
         return fail(str(exc))
-    text = json.dumps(summary, indent=2, default=float)
+    except RunError as exc:
+        return fail(str(exc), code=1)
+    text = json_text(summary)
     if args.summary is not None:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
         args.summary.write_text(text + "\n")
     print(text)
+    faults = summary.get("faults") or []
+    if faults:
+        print(f"hilbridge: the run ended in a fault ({len(faults)} report(s)); the summary is written:", file=sys.stderr)
+        for line in faults:
+            print(f"  {line}", file=sys.stderr)
+        return EXIT_FAULT
     return 0

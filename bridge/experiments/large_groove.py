@@ -9,7 +9,6 @@ regenerates every figure and number of docs/large-grooves.md.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -17,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.runtime.results import json_text
 from firmware_sim.base import ArrayF, ParamError, ParamValue
 from firmware_sim.large_groove import TOOLS, tool_stiffness_n_per_m
 from firmware_sim.large_groove_model import radius_error_um
@@ -189,7 +189,7 @@ def write_report(out_dir: Path, exp: Any, rig: Any, run: Any, summary: Mapping[s
     title = f"large groove, {tool} ball — {summary['compensation']}"
     plot_section_errors(out_dir / "section_error.png", runs, title, nominal_radius_mm(tool))
     plot_normal_force(out_dir / "normal_force.png", [(str(summary["compensation"]), m)], title)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    (out_dir / "summary.json").write_text(json_text(summary) + "\n")
     md = [f"# {title}", "", "| quantity | value |", "|---|---|"]
     md += [f"| `{k}` | {v:.4g} |" if isinstance(v, float) else f"| `{k}` | {v} |"
            for k, v in summary.items() if not isinstance(v, dict | list)]

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from bridge.runtime.results import json_text
 from protocols.errors import HilbridgeError
 
 PROFILE_COLUMNS = ("x_mm", "desired_depth_um", "measured_depth_um", "error_um", "encoder_depth_um",
@@ -126,7 +127,7 @@ def report_recording(path: Path, out: Path | None = None) -> Path:
         summary = summarize_any(exp, rec.rig, run)
     if exp.kind != "groove":
         out.mkdir(parents=True, exist_ok=True)
-        (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+        (out / "summary.json").write_text(json_text(summary) + "\n")
         md = [f"# {rec.experiment}", "", "| quantity | value |", "|---|---|"]
         md += [f"| `{k}` | {v} |" for k, v in summary.items() if not isinstance(v, dict | list)]
         (out / "report.md").write_text("\n".join(md) + "\n")

@@ -94,6 +94,7 @@ def run_experiment(
                            f"{', '.join(external)}, played by a real device"}
             if external:
                 summary["external"] = external
+            summary["faults"] = out.faults()
             if realtime:
                 from bridge.runtime.realtime import realtime_summary
 

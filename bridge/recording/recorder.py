@@ -94,6 +94,7 @@ from bridge.recording.mcap_io import (
     McapRecorder,
 )
 from bridge.rig.config import Rig
+from bridge.runtime.results import json_text
 from protocols.decode import FrameDecoder
 from protocols.errors import FrameError
 from protocols.frames import StreamCodec
@@ -682,7 +683,7 @@ class _Writer:
         info = {k: run[k] for k in ("transport", "wall_time_s", "sim_time_s", "frames", "stats")}
         mcap.add_attachment("run.json", json.dumps(info, default=str).encode(), "application/json")
         if summary is not None:
-            mcap.add_attachment("summary.json", json.dumps(summary, indent=2, default=float).encode(),
+            mcap.add_attachment("summary.json", json_text(summary).encode(),
                                 "application/json")
         self._write_result("complete", "", run, summary)
 

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import sys
 from pathlib import Path
@@ -13,6 +12,7 @@ import numpy as np
 
 from bridge.rig.hardware import Hardware, Role, load_hardware
 from bridge.runtime.node import NodeRuntime
+from bridge.runtime.results import EXIT_FAULT, json_text
 from firmware_sim.base import ParamError
 
 
@@ -20,7 +20,15 @@ def save_node_output(out: Path, rt: NodeRuntime) -> None:
     """What ``hilbridge node --out DIR`` leaves: DIR/NAME.npz (logs) and DIR/NAME.json (stats)."""
     out.mkdir(parents=True, exist_ok=True)
     np.savez(out / f"{rt.name}.npz", **rt.device.logs())  # type: ignore[arg-type]
-    (out / f"{rt.name}.json").write_text(json.dumps(rt.stats(), default=str))
+    (out / f"{rt.name}.json").write_text(json_text(rt.stats(), indent=None))
+
+
+def report_faults(rt: NodeRuntime) -> int:
+    """Print what ended the node's run in a fault on stderr; the node's exit code (0 or EXIT_FAULT)."""
+    faults = rt.fault_report()
+    for f in faults:
+        print(f"{rt.name}: the run ended in a fault: {f['text']}", file=sys.stderr)
+    return EXIT_FAULT if faults else 0
 
 
 def _fail(msg: str) -> int:
@@ -137,4 +145,4 @@ def run_realtime_node(args: argparse.Namespace, rig: Any, hardware: Hardware | N
         print(f"{args.device}: injected faults {counts}", file=sys.stderr)
     print(f"{args.device}: done at t = {rt.t_done_ns / 1e9:.6f} s ({rt.stop_reason}), {rt.frames_sent} frames sent, "
           f"{rt.frames_received} received", file=sys.stderr)
-    return 0
+    return report_faults(rt)

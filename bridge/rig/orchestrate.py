@@ -26,7 +26,7 @@ import numpy as np
 
 from bridge.rig.config import Rig
 from bridge.runtime.node import NodeRuntime
-from bridge.runtime.results import Logs, RunError, RunOutput
+from bridge.runtime.results import EXIT_FAULT, Logs, RunError, RunOutput
 from bridge.runtime.schedulers import run_shared_bus
 from bridge.transports.busmap import BusMap, Transport, hub_map, socketcan_map, vcan_reason
 from bridge.transports.virtual import shutdown_all
@@ -250,14 +250,18 @@ def _follow_progress(proc: subprocess.Popen[str], progress: Callable[[float], No
 
 
 def _wait_all(procs: Mapping[str, subprocess.Popen[str]]) -> tuple[str, int] | None:
-    """Wait for every process; on the first failure stop the others and return it."""
+    """Wait for every process; on the first failure stop the others and return it.
+
+    A node that ended in a fault (exit :data:`~bridge.runtime.results.EXIT_FAULT`) ran to its
+    end and wrote its output: not a failure here (the run's summary reports the fault).
+    """
     while True:
         running = False
         for node, p in procs.items():
             code = p.poll()
             if code is None:
                 running = True
-            elif code != 0:
+            elif code not in (0, EXIT_FAULT):
                 for other in procs.values():
                     if other.poll() is None:
                         other.terminate()

@@ -64,9 +64,11 @@ from firmware_sim.base import ArrayF, Device, DeviceState, Inputs, Outputs
 from protocols.counters import unwrap
 from protocols.errors import FrameError, HilbridgeError
 from protocols.frames import (
+    SEVERITY_FATAL,
     Event,
     EventCodec,
     Fault,
+    FaultCode,
     Heartbeat,
     NodeState,
     StreamCodec,
@@ -731,6 +733,27 @@ class NodeRuntime(Inputs, Outputs):
                 self._last_progress = self.clock()
             self.check_timeout()
 
+    def fault_report(self) -> list[dict[str, str]]:
+        """What ended this node's run in a fault, in words: ``[{"source", "kind", "text"}]`` (empty if nothing).
+
+        ``kind`` is ``device`` (our device latched FAULT), ``frame`` (a fatal fault frame
+        from ``source``) or ``heartbeat`` (real time: ``source``'s heartbeat was lost).
+        """
+        out: list[dict[str, str]] = []
+        if self.device.state is DeviceState.FAULT:
+            out.append({"source": self.name, "kind": "device",
+                        "text": f"FAULT: {self.device.fault_text or 'latched (the device gave no reason)'}"})
+        for producer, f in self.faults:
+            if f.severity >= SEVERITY_FATAL:
+                try:
+                    code = FaultCode(f.code).name
+                except ValueError:
+                    code = "unknown code"
+                out.append({"source": producer, "kind": "frame",
+                            "text": f"fatal fault {code} (0x{int(f.code):04X}, detail {f.detail}) from {producer} "
+                                    f"at {f.time_us / 1e6:.4f} s"})
+        return out
+
     def frames_by_bus(self) -> dict[str, int]:
         out: Counter[str] = Counter()
         for k, v in self.traffic.items():
@@ -744,6 +767,8 @@ class NodeRuntime(Inputs, Outputs):
             "frames_sent": self.frames_sent,
             "frames_received": self.frames_received,
             "frame_errors": len(self.frame_errors),
+            "state": self.device.state.value,
+            "faults": self.fault_report(),
             "inputs": {k: s.counts() for k, s in self.inputs.items()},
             "saturated_frames": {k: o.saturated for k, o in self.outputs.items()},
             "frames_by_bus": self.frames_by_bus(),

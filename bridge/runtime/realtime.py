@@ -542,6 +542,14 @@ class RealtimeRuntime(NodeRuntime):
             "stop_reason": self.stop_reason,
         }
 
+    def fault_report(self) -> list[dict[str, str]]:
+        """As in virtual time, and each peer whose heartbeat this node lost."""
+        lost = [{"source": peer, "kind": "heartbeat",
+                 "text": f"heartbeat of {peer} lost after {silent_ms:.1f} ms of silence "
+                         f"(> {self.heartbeat_misses} x {self._watch[peer].period_ns / 1e6:g} ms)"}
+                for peer, silent_ms in self.lost_peers.items()]
+        return lost + super().fault_report()
+
     def stats(self) -> dict[str, object]:
         out = super().stats()
         out["mode"] = "realtime"
