@@ -27,8 +27,24 @@ VCAN_HOWTO = (
 )
 
 
+def _deselect_realtime(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Wall-clock tests (``realtime``) run only when the marker expression asks for them.
+
+    They follow the wall clock (real-time nodes), so their bounds are set for their own CI
+    stage (``pytest -m realtime``, a load of up to 4 on 2 cores); the default suite
+    (``pytest -m "not vcan"``) leaves them out and holds on a busy machine.
+    """
+    if "realtime" in (config.option.markexpr or ""):
+        return
+    drop = [i for i in items if "realtime" in i.keywords]
+    if drop:
+        config.hook.pytest_deselected(items=drop)
+        items[:] = [i for i in items if "realtime" not in i.keywords]
+
+
 @pytest.hookimpl(trylast=True)  # after -m deselection: only selected vcan tests count
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    _deselect_realtime(config, items)
     reason = vcan_available()
     if reason is None:
         return

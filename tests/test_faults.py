@@ -117,6 +117,7 @@ def _realtime_pair(spec: FaultSpec, extra: list[can.Message] | None = None) -> t
     return rk, fb
 
 
+@pytest.mark.realtime
 def test_real_time_counts_every_injected_fault_and_holds_the_last_value() -> None:
     rk, fb = _realtime_pair(FaultSpec(drop=0.08, duplicate=0.08, reorder=0.08, seed=2))
     c = fb.counts
@@ -136,6 +137,7 @@ def test_real_time_counts_every_injected_fault_and_holds_the_last_value() -> Non
     assert np.allclose(v, counts * 0.001, atol=3.1e-4)  # on the ramp grid, up to one 16-bit count
 
 
+@pytest.mark.realtime
 def test_error_frames_and_bus_off_are_counted_and_noted() -> None:
     errors = [can.Message(arbitration_id=CAN_ERR_PROT, is_error_frame=True, data=bytes(8)) for _ in range(3)]
     errors.append(can.Message(arbitration_id=0x040, is_error_frame=True, data=bytes(8)))  # CAN_ERR_BUSOFF

@@ -141,6 +141,7 @@ def _finish(procs: dict[str, subprocess.Popen[str]], wd: Path, skip: tuple[str, 
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_says_so(tmp_path: Path) -> None:
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=4.0)
     with HubServer(port=0) as hub:
@@ -196,6 +197,7 @@ def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_hub_restart_mid_run_clients_reconnect_go_on_and_log_the_gap(tmp_path: Path) -> None:
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=2.0)
     hub = HubServer(port=0)
@@ -225,6 +227,7 @@ def test_hub_restart_mid_run_clients_reconnect_go_on_and_log_the_gap(tmp_path: P
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_realtime_rig_on_a_hub_at_another_loopback_address(tmp_path: Path) -> None:
     """Multi-host in miniature: the hub on 127.0.0.2, the nodes connecting to it over TCP; the
     machine's buses come from the config's [hardware] table (as a device on its own interfaces)."""

@@ -81,6 +81,7 @@ def _check(out: RunOutput, stats: dict) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_third_party_daq_over_the_hub_in_real_time(tmp_path: Path) -> None:
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=1.0)
     with HubServer(port=0) as hub:
@@ -90,6 +91,7 @@ def test_third_party_daq_over_the_hub_in_real_time(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(tmp_path: Path) -> None:
     # python-can's stock slcan client reads its port one byte per call: about 400 64-byte FD
     # frames/s here, so the sensor wires run at 2.5 kHz (250 force frames/s) for this test
