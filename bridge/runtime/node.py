@@ -250,43 +250,27 @@ class NodeRuntime(Inputs, Outputs):
         # the stream frames of that tick (what makes a stream frame a promise).
 
     def _flush(self, o: OutStream) -> None:
-        n_frame = o.wire.samples_per_frame
-        if o.pending_n < n_frame:
+        """Send every complete frame ``o`` holds (one servo period's worth, encoded at once)."""
+        if o.pending_n < o.samples_per_frame:
             return
-        block = np.concatenate(o.pending) if len(o.pending) > 1 else o.pending[0]
-        full = (len(block) // n_frame) * n_frame
-        part = block[:full]
-        # StreamCodec.to_counts inlined for the in-range case (the same rint and limits)
-        raw = np.rint(part * o.counts_per_unit) if o.counts_per_unit != 1.0 else np.rint(part)
-        if raw.size and o.count_lo <= raw.min() and raw.max() <= o.count_hi:
-            counts, saturated = raw, False
-        else:
-            counts, saturated = o.codec.to_counts(part)
+        first = o.next_index
+        frames, saturated = o.take_frames()
         if saturated:
             o.saturated += 1
             if o.saturated == 1:
-                self.note(o.next_index * o.wire.period_ns, f"{o.wire.name}: output saturated at the converter rails")
+                self.note(first * o.period_ns, f"{o.wire.name}: output saturated at the converter rails")
         wire = o.wire
-        payload = counts.astype(wire.dtype).tobytes()
-        n_frames = full // n_frame
-        size = len(payload) // n_frames
-        pad = o.pad
         can_id, ext, fd, bus_name = wire.can_id, wire.extended, o.is_fd, wire.bus
         send, on_frame, make = o.bus.send, self.on_frame, WireMessage.frame
-        first = o.next_index
-        for j in range(n_frames):
-            data = ((first + j * n_frame) & 0xFFFF).to_bytes(2, "little") + payload[j * size:(j + 1) * size] + pad
+        for data in frames:
             msg = make(can_id, ext, data, fd)
             send(msg)
             if on_frame is not None:
                 on_frame(bus_name, msg, True)
+        n_frames = len(frames)
         self.frames_sent += n_frames
         self.sent_by_bus[id(o.bus)] += n_frames
         self.traffic[(bus_name, self.t_done_ns // TRAFFIC_WINDOW_NS, o.dlc, fd, ext)] += n_frames
-        o.next_index += full
-        rest = block[full:]
-        o.pending = [rest] if len(rest) else []
-        o.pending_n = len(rest)
 
     def send(self, frame: str, event: Event) -> None:
         ef = self._event_frames.get(frame) or self.harness.event(frame)  # the latter raises for unknown names

@@ -7,9 +7,9 @@ from collections.abc import Callable, Sequence
 
 import can
 
-from bridge.runtime.node import NodeError, NodeRuntime
+from bridge.runtime.node import BusLink, NodeError, NodeRuntime
 from firmware_sim.base import DeviceState
-from protocols.wires import Harness
+from protocols.wires import Harness, StreamWire
 
 
 def run_cooperative(
@@ -75,9 +75,23 @@ def run_shared_bus(
             ids = producer_by_bus.setdefault(id(b), {})
             for item in harness.on_bus(name):
                 ids[item.can_id] = item.producer
-    # each node gets the frames it reads (or that carry promises to it), events and unknown IDs
-    listeners = {id(b): [(n, n.link_of(b), n.ignored_ids(b), n.stream_wires(b)) for n in nodes
-                         if any(x is b for x in n.buses.values())] for b in buses}
+    # Each node gets the frames it reads (or that carry promises to it), events and unknown IDs.
+    # Per bus and frame ID, who gets a frame: (node, its wire for the fast path or None, link).
+    Route = list[tuple[NodeRuntime, StreamWire | None, BusLink]]
+    plain_routes: dict[int, dict[int, Route]] = {}  # standard-ID data frames
+    other_routes: dict[int, dict[int, Route]] = {}  # extended, error and remote frames
+    everyone: dict[int, Route] = {}  # IDs not in the harness: every node counts them
+    for b in buses:
+        lst = [(n, n.link_of(b), n.ignored_ids(b), n.stream_wires(b)) for n in nodes
+               if any(x is b for x in n.buses.values())]
+        everyone[id(b)] = [(n, None, link) for n, link, _, _ in lst]
+        plain: dict[int, Route] = {}
+        other: dict[int, Route] = {}
+        for cid, src in producer_by_bus.get(id(b), {}).items():
+            takers = [(n, link, streams) for n, link, ignored, streams in lst if cid not in ignored and n.name != src]
+            plain[cid] = [(n, streams.get(cid) if n.on_frame is None else None, link) for n, link, streams in takers]
+            other[cid] = [(n, None, link) for n, link, _ in takers]
+        plain_routes[id(b)], other_routes[id(b)] = plain, other
     order = dataflow_order(nodes, harness)
 
     read = {id(b): 0 for b in buses}
@@ -94,22 +108,20 @@ def run_shared_bus(
             if not new:
                 continue
             read[id(b)] = sent
-            ids = producer_by_bus.get(id(b), {})
-            lst = listeners[id(b)]
+            plain, other, unknown = plain_routes[id(b)], other_routes[id(b)], everyone[id(b)]
+            recv = b.recv
             # exactly the frames sent since the last read: no empty read to learn the queue is dry
             for _ in range(new):
-                msg = b.recv(0.0)
+                msg = recv(0.0)
                 if msg is None:
                     raise NodeError(f"in-process bus {getattr(b, 'channel_info', b)!r} lost a frame: "
                                     f"{new} were sent since the last read")
                 got = True
-                src = ids.get(msg.arbitration_id)
-                cid = msg.arbitration_id
-                plain = not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame)
-                for n, link, ignored, streams in lst:
-                    if cid in ignored or n.name == src or n.finished:
+                routes = (other if msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame
+                          else plain).get(msg.arbitration_id, unknown)
+                for n, wire, link in routes:
+                    if n.finished:
                         continue
-                    wire = streams.get(cid) if plain and n.on_frame is None else None
                     if wire is None:
                         n.receive(msg, link)
                     else:  # a plain stream frame: receive()'s path without its lookups

@@ -20,6 +20,7 @@ Both keep ``data[0]`` as the value before the first sample (zero) and sample k a
 
 from __future__ import annotations
 
+import struct
 from array import array
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -146,6 +147,7 @@ class SampleBuffer:
         self.shape = (wire.samples_per_frame, len(wire.channels))
         self.period_ns = wire.period_ns
         self.latency_ns = wire.latency_ns
+        self._row_shift = wire.period_ns - wire.latency_ns
         # counts -> what is on the wire: volts for analog, counts otherwise
         self.scale = float(self.codec.to_wire_values(np.ones(1))[0])
 
@@ -239,15 +241,14 @@ class InStream(SampleBuffer):
             self.materialize()
         # row of sample floor((t − latency)/T) in data, which holds the value before sample 0
         # in row 0: floor((t − latency + T)/T), clamped at 0
-        row = (np.asarray(t_ns, dtype=np.int64) + (self.period_ns - self.latency_ns)) // self.period_ns
-        if row.size and int(row.max()) > self.n:
-            if self.end_ns is None:
-                raise StreamReadError(
-                    f"device read {self.wire.name!r} at t={int(np.max(t_ns))} ns, sample {int(row.max()) - 1}, "
-                    f"but only {self.n} samples are held (device read past t_end: a device bug)")
-            np.minimum(row, self.n, out=row)
-        np.maximum(row, 0, out=row)
-        return self.data.take(row, axis=0)
+        row = (np.asarray(t_ns, dtype=np.int64) + self._row_shift) // self.period_ns
+        n = self.n
+        if row.size and self.end_ns is None and int(row.max()) > n:
+            raise StreamReadError(
+                f"device read {self.wire.name!r} at t={int(np.max(t_ns))} ns, sample {int(row.max()) - 1}, "
+                f"but only {n} samples are held (device read past t_end: a device bug)")
+        # rows below 0 read the value before sample 0, rows past n (an ended producer) the last one
+        return self.data[: n + 1].take(row, axis=0, mode="clip")
 
     def at(self, t_ns: int) -> ArrayF:
         if self.raw:
@@ -365,24 +366,94 @@ class LatestValueStore(SampleBuffer):
         return int_series(self.latency_ns_series)
 
 
+#: Blocks of up to this many values (samples × channels) are encoded in plain Python: on
+#: the few samples of one servo period that is several times cheaper than numpy's per-call cost.
+SMALL_BLOCK_VALUES = 16
+
+
 @dataclass
 class OutStream:
+    """One output wire: samples the device emitted, packed into frames once a frame is complete.
+
+    ``take_frames`` encodes every complete frame pending, all at once (one servo period's
+    worth per call): counts = ``rint(value · counts_per_unit)`` as the converter does
+    (:meth:`protocols.frames.StreamCodec.to_counts`), clipped at the rails (then saturated);
+    each frame is the 16-bit index of its first sample, the counts, and CAN FD padding.
+    """
+
     wire: StreamWire
     codec: StreamCodec
     bus: can.BusABC
-    pending: list[npt.NDArray[np.float64]] = field(default_factory=list)
+    pending: list[ArrayF] = field(default_factory=list)
     pending_n: int = 0
     next_index: int = 0  # index of the first pending sample
     saturated: int = 0
 
     def __post_init__(self) -> None:
+        w = self.wire
         self.dlc = self.codec.dlc
         self.is_fd = self.codec.is_fd
-        self.pad = b"\x00" * (self.dlc - self.wire.payload_bytes)
+        self.pad = b"\x00" * (self.dlc - w.payload_bytes)
         self.counts_per_unit, self.count_lo, self.count_hi = self.codec.count_range()
-        self.samples_per_frame = self.wire.samples_per_frame
-        self.period_ns = self.wire.period_ns
+        self.samples_per_frame = w.samples_per_frame
+        self.period_ns = w.period_ns
+        self.values_per_frame = w.samples_per_frame * len(w.channels)
+        self._symmetric = self.count_lo == -self.count_hi - 1  # two's complement: one |x| test
+        # index, counts, padding: one struct per frame for the small-block path
+        self._frame = struct.Struct("<H" + np.dtype(w.dtype).char * self.values_per_frame + "x" * len(self.pad))
 
     def end_time_ns(self) -> int:
         """Samples with time < this have been emitted."""
         return (self.next_index + self.pending_n) * self.wire.period_ns
+
+    def take_frames(self) -> tuple[list[bytes], bool]:
+        """The data bytes of every complete frame pending (removed from ``pending``), and whether
+        a value was clipped at the converter's rails."""
+        spf = self.samples_per_frame
+        pending = self.pending
+        block = np.concatenate(pending) if len(pending) > 1 else pending[0]
+        n_frames = len(block) // spf
+        full = n_frames * spf
+        part = block if full == len(block) else block[:full]
+        first = self.next_index
+        frames = self._pack_small(part, first, n_frames) if part.size <= SMALL_BLOCK_VALUES else None
+        saturated = False
+        if frames is None:
+            frames, saturated = self._pack(part, first, n_frames)
+        self.next_index = first + full
+        rest = block[full:]
+        self.pending = [rest] if len(rest) else []
+        self.pending_n = len(rest)
+        return frames, saturated
+
+    def _pack_small(self, part: ArrayF, first: int, n_frames: int) -> list[bytes] | None:
+        """Python floats: the same IEEE product and round-half-even as numpy's ``rint``; None
+        if a value is not finite or off the rails (the general path saturates it)."""
+        flat = part.ravel().tolist()
+        k = self.counts_per_unit
+        try:
+            vals = [round(x * k) for x in flat] if k != 1.0 else [round(x) for x in flat]
+        except (ValueError, OverflowError):  # NaN, inf
+            return None
+        if not (self.count_lo <= min(vals) and max(vals) <= self.count_hi):
+            return None
+        pack, per, spf = self._frame.pack, self.values_per_frame, self.samples_per_frame
+        return [pack((first + j * spf) & 0xFFFF, *vals[j * per:(j + 1) * per]) for j in range(n_frames)]
+
+    def _pack(self, part: ArrayF, first: int, n_frames: int) -> tuple[list[bytes], bool]:
+        # StreamCodec.to_counts inlined for the in-range case (the same rint and limits)
+        k = self.counts_per_unit
+        raw = np.rint(part * k) if k != 1.0 else np.rint(part)
+        if self._symmetric:
+            ok = float(np.abs(raw).max()) <= self.count_hi  # NaN compares False
+        else:
+            ok = self.count_lo <= raw.min() and raw.max() <= self.count_hi
+        if ok:
+            counts, saturated = raw, False
+        else:
+            counts, saturated = self.codec.to_counts(part)
+        payload = counts.astype(self.wire.dtype).tobytes()
+        size = len(payload) // n_frames
+        spf, pad = self.samples_per_frame, self.pad
+        return [((first + j * spf) & 0xFFFF).to_bytes(2, "little") + payload[j * size:(j + 1) * size] + pad
+                for j in range(n_frames)], saturated
