@@ -22,7 +22,9 @@ from bridge.rig.config import Rig
 from bridge.rig.hardware import split_config
 from bridge.rig.orchestrate import node_command, run_rig
 from bridge.runtime.epoch import EpochGate, read_epoch
-from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime, _LatestStream
+from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime
+from bridge.runtime.results import EXIT_FAULT
+from bridge.runtime.streams import ArrivalStamp, LatestValueStore
 from bridge.transports.busmap import Transport, hub_map
 from bridge.transports.hub import HubServer
 from bridge.transports.reconnect import ReconnectingBus
@@ -33,7 +35,7 @@ from protocols.wires import Node
 
 def test_latest_value_store_holds_gaps_and_drops_late_frames() -> None:
     rig = experiment_rig("linear-groove")
-    s = _LatestStream(rig.harness.wire("force"))
+    s = LatestValueStore(rig.harness.wire("force"), ArrivalStamp())
     frame = np.ones((10, 3))
     s.store(0, frame * 1.0)
     s.store(20, frame * 3.0)  # samples 10..19 never came: held at the last value
@@ -125,18 +127,21 @@ def _wait_wall(t_ns: int) -> None:
         time.sleep(0.005)
 
 
-def _finish(procs: dict[str, subprocess.Popen[str]], wd: Path, skip: tuple[str, ...] = ()) -> dict[str, dict]:
+def _finish(procs: dict[str, subprocess.Popen[str]], wd: Path, skip: tuple[str, ...] = (),
+            faulted: tuple[str, ...] = ()) -> dict[str, dict]:
+    """Wait for the nodes; those in ``faulted`` must exit EXIT_FAULT (the run ended in a fault), the others 0."""
     stats = {}
     for n, p in procs.items():
         code = p.wait(60)
         if n in skip:
             continue
-        assert code == 0, (wd / f"{n}.stderr").read_text()[-3000:]
+        assert code == (EXIT_FAULT if n in faulted else 0), (wd / f"{n}.stderr").read_text()[-3000:]
         stats[n] = json.loads((wd / f"{n}.json").read_text())
     return stats
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_says_so(tmp_path: Path) -> None:
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=4.0)
     with HubServer(port=0) as hub:
@@ -148,7 +153,7 @@ def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_
             _wait_wall(epoch + 600_000_000)
             procs["daq"].kill()  # SIGKILL: no final heartbeat, the link just goes quiet
             kill_wall_s = time.time()
-            stats = _finish(procs, tmp_path, skip=("daq",))
+            stats = _finish(procs, tmp_path, skip=("daq",), faulted=("pmac", "machine"))
         finally:
             for p in procs.values():
                 if p.poll() is None:
@@ -178,6 +183,11 @@ def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_
     assert "state" in LOG_COLUMNS
     notes = " ".join(t for _, t in pmac["notes"])
     assert "heartbeat of daq lost" in notes and "all axes killed" in notes
+    # and it is loud: the fault in words on stderr, and in the statistics the summary reads
+    err = (tmp_path / "pmac.stderr").read_text()
+    assert "the run ended in a fault: heartbeat of daq lost after" in err
+    assert "the run ended in a fault: FAULT: fatal fault 0x1005" in err
+    assert {f["kind"] for f in pmac["faults"]} >= {"heartbeat", "device"}
     # the machine heard the PMAC's fault and stopped; nothing was lost on the links that lived
     assert stats["machine"]["realtime"]["stop_reason"] == "inputs ended"
     for node in ("pmac", "machine"):
@@ -187,6 +197,7 @@ def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_hub_restart_mid_run_clients_reconnect_go_on_and_log_the_gap(tmp_path: Path) -> None:
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=2.0)
     hub = HubServer(port=0)
@@ -216,6 +227,7 @@ def test_hub_restart_mid_run_clients_reconnect_go_on_and_log_the_gap(tmp_path: P
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_realtime_rig_on_a_hub_at_another_loopback_address(tmp_path: Path) -> None:
     """Multi-host in miniature: the hub on 127.0.0.2, the nodes connecting to it over TCP; the
     machine's buses come from the config's [hardware] table (as a device on its own interfaces)."""

@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
 from bridge.cli.common import add_param_args, add_run_args, fail
 from bridge.experiments.registry import EXPERIMENTS, Compensation
 from bridge.rig.config import parse_sets
+from bridge.runtime.results import EXIT_FAULT, RunError, json_text
 from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError
 
@@ -64,14 +64,22 @@ def cmd_run(args: argparse.Namespace) -> int:
         )
     except (ParamError, ValueError) as exc:
         return fail(str(exc))
+    except RunError as exc:
+        return fail(str(exc), code=1)
     errors = {n: k for n, k in summary.get("frame_errors", {}).items() if k}
     if errors:
         print(f"warning: {sum(errors.values())} received frames could not be used and were ignored "
               f"({', '.join(f'{n} {k}' for n, k in errors.items())}): IDs not in the harness or data that does "
               "not decode, from another sender on the bus; frame_errors in the summary", file=sys.stderr)
-    text = json.dumps(summary, indent=2, default=float)
+    text = json_text(summary)
     if args.summary is not None:
         args.summary.parent.mkdir(parents=True, exist_ok=True)
         args.summary.write_text(text + "\n")
     print(text)
+    faults = summary.get("faults") or []
+    if faults:
+        print(f"hilbridge: the run ended in a fault ({len(faults)} report(s)); the summary is written:", file=sys.stderr)
+        for line in faults:
+            print(f"  {line}", file=sys.stderr)
+        return EXIT_FAULT
     return 0

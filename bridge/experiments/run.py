@@ -96,6 +96,7 @@ def run_experiment(
                 summary["external"] = external
             # frames a node received but could not use: IDs not in the harness, data that does not decode
             summary["frame_errors"] = {n: int(s.get("frame_errors", 0)) for n, s in out.stats.items()}
+            summary["faults"] = out.faults()
             if realtime:
                 from bridge.runtime.realtime import realtime_summary
 
