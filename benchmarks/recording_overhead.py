@@ -32,7 +32,6 @@ from bridge.experiments.registry import (  # noqa: E402
     experiment_rig,
     load_recording,
 )
-from bridge.experiments.run import summarize_any  # noqa: E402
 from bridge.recording.recorder import RunRecorder  # noqa: E402
 from bridge.rig.orchestrate import run_rig  # noqa: E402
 from bridge.transports.busmap import Transport  # noqa: E402
@@ -50,7 +49,7 @@ def timed(args: argparse.Namespace, record: Path | None, writer: str) -> tuple[f
     rig = experiment_rig(args.experiment, compensation=args.compensation, duration_s=args.duration)
     recorder = RunRecorder(record, rig, experiment=args.experiment, writer=writer) if record else None
     out = run_rig(rig, Transport(args.transport), on_frame=recorder.on_frame if recorder else None)
-    summary = summarize_any(EXPERIMENTS[args.experiment], rig, out)
+    summary = EXPERIMENTS[args.experiment].summary_of(rig, out)
     if recorder is not None:
         recorder.finish(out, summary)
     return time.perf_counter() - t0, cpu_s() - c0, summary

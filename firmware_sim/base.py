@@ -19,6 +19,7 @@ are known, so a device never waits and never reads the wall clock.
 
 from __future__ import annotations
 
+import difflib
 import enum
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
@@ -85,9 +86,18 @@ class Param:
                 raise ParamError(f"{self.key}: {v!r} {self.unit} is out of range ({self.range_text()})")
         return v
 
+    @property
+    def type_name(self) -> str:
+        """``bool``, ``int``, ``float`` or ``str``: the type a value is coerced to."""
+        return type(self.default).__name__
+
     def range_text(self) -> str:
         if self.choices:
             return "one of " + ", ".join(self.choices)
+        if isinstance(self.default, bool):
+            return "true or false"
+        if isinstance(self.default, str):
+            return "text"
         lo = "-inf" if self.minimum is None else f"{self.minimum:g}"
         hi = "inf" if self.maximum is None else f"{self.maximum:g}"
         return f"range {lo} .. {hi} {self.unit}".rstrip()
@@ -108,8 +118,8 @@ class Params(Mapping[str, ParamValue]):
 
     def set(self, key: str, value: ParamValue) -> None:
         if key not in self.decls:
-            near = [k for k in self.decls if k.split(".")[0] == key.split(".")[0]][:8]
-            hint = f"; keys in {key.split('.')[0]!r}: {', '.join(near)}" if near else ""
+            near = difflib.get_close_matches(key, list(self.decls), n=3, cutoff=0.6)
+            hint = f"; did you mean {' or '.join(repr(k) for k in near)}?" if near else ""
             raise ParamError(f"unknown parameter {key!r}{hint} (see `hilbridge params`)")
         self._values[key] = self.decls[key].validate(value)
 

@@ -105,17 +105,6 @@ class Program(enum.Enum):
     HOLD = "hold"  # hold position
 
 
-#: Parameter values of the feed-drive experiments (the rig's defaults are the paper's step run).
-#: forming-hemisphere: XY circles at equal Z steps against a forming tool's loads — the sheet
-#: pushes the tool up with 1.5 kN (+z on the head) and drags it with 0.5 kN against its XY
-#: velocity (modelling choice: ISF forces of a ~1 mm sheet, far below F_max = 6.28 kN).
-EXPERIMENT_VALUES: dict[str, dict[str, ParamValue]] = {
-    "feed-drive-step": {"pmac.program": "step", "feed_drive.load_profile": "paper"},
-    "forming-hemisphere": {"pmac.program": "hemisphere", "feed_drive.load_profile": "none",
-                           "feed_drive.z.force_n": 1500.0, "feed_drive.drag_force_n": 500.0,
-                           "pmac.settle_s": 0.5},
-}
-
 #: (K_PP 1/s, K_IP PMAC, K_DP PMAC, K_PV Hz, K_DV PMAC) of the paper's two tunings (§3).
 PAPER_TUNINGS: dict[Tuning, tuple[float, float, float, float, float]] = {
     Tuning.MILLING: (40.0, 64.0, 500.0, 60.0, 0.1),

@@ -215,9 +215,9 @@ def test_harness_must_match_the_servo_rate() -> None:
 
 def test_hemisphere_contour_numbers() -> None:
     from bridge.analysis.feed_drive import hemisphere_summary
-    from firmware_sim.cascade import EXPERIMENT_VALUES
+    from bridge.experiments.feed_drive import PRESETS
 
-    small = {**EXPERIMENT_VALUES["forming-hemisphere"], "pmac.hemisphere_radius_mm": 0.6,
+    small = {**PRESETS["forming-hemisphere"], "pmac.hemisphere_radius_mm": 0.6,
              "pmac.hemisphere_z_step_mm": 0.1, "pmac.hemisphere_contours": 1, "pmac.feed_mm_per_min": 600.0,
              "pmac.settle_s": 0.05}
     s = {}

@@ -33,7 +33,7 @@ def test_cli_run_gives_the_summary_and_the_report(tmp_path: Path, capsys: pytest
 def test_same_seed_same_profile_and_seed_moves_it() -> None:
     def sha(seed: int) -> str:
         s = run_experiment("large-groove", tool="0.8mm", compensation="deflection", transport=Transport.VIRTUAL,
-                           duration_s=0.6, seed=seed, show_progress=False)
+                           duration_s=0.6, seed=seed).summary
         return str(s["profile_sha256"])
 
     first = sha(4)
@@ -52,7 +52,7 @@ def test_unknown_tool_and_unsupported_options_are_refused_clearly() -> None:
         experiment_rig("large-groove", tool="2.0mm")
     with pytest.raises(ParamError, match="large-groove supports --compensation none or deflection"):
         experiment_rig("large-groove", tool="0.8mm", compensation="depth")
-    with pytest.raises(ParamError, match="--tool applies to the large-groove experiment only"):
+    with pytest.raises(ParamError, match="--tool applies to large-groove, not linear-groove; linear-groove takes --compensation"):
         experiment_rig("linear-groove", tool="0.8mm")
     with pytest.raises(ParamError, match=r"machine\.tool_instance"):
         experiment_rig("large-groove", tool="0.8mm", values={"machine.tool_instance": 3})

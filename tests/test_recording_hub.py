@@ -34,7 +34,7 @@ def test_hub_recording_matches_virtual(tmp_path: Path) -> None:
     for transport in (Transport.VIRTUAL, Transport.HUB):
         path = tmp_path / f"{transport.value}.mcap"
         s = run_experiment("linear-groove", compensation="deflection", transport=transport, duration_s=0.3, seed=3,
-                           record=path, show_progress=False)
+                           record=path).summary
         runs[transport] = (path, s)
     (vpath, vs), (hpath, hs) = runs[Transport.VIRTUAL], runs[Transport.HUB]
     assert hs["profile_sha256"] == vs["profile_sha256"]

@@ -36,7 +36,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         path = d / f"{comp}.mcap"
         report_dir = d / f"{comp}-run-report" if comp == "deflection" else None  # a `run --report` dir
         summary = run_experiment("linear-groove", compensation=comp, transport=Transport.VIRTUAL, duration_s=0.5,
-                                 record=path, report_dir=report_dir, show_progress=False)
+                                 record=path, report_dir=report_dir).summary
         out[comp] = (path, summary)
     return out
 
@@ -104,12 +104,15 @@ def test_compare_overlays_recordings_and_report_dirs(runs: dict[str, Any], tmp_p
 
 
 def test_profile_csv_round_trip(runs: dict[str, Any], tmp_path: Path) -> None:
-    from bridge.experiments.reports import read_profile_csv, write_profile_csv
+    from bridge.experiments.reports import read_series_csv, write_series_csv
+    from bridge.experiments.thesis_grooves import LINEAR_GROOVE, PROFILE_COLUMNS, run_data_of
 
     r = load_recording(runs["deflection"][0])
     d = run_data(r.rig, r.require_run())
-    write_profile_csv(tmp_path / "p.csv", d)
-    back: RunData = read_profile_csv(tmp_path / "p.csv")
+    series = LINEAR_GROOVE.series(r.rig, r.require_run())
+    assert series is not None
+    write_series_csv(tmp_path / "p.csv", series)
+    back: RunData = run_data_of(read_series_csv(tmp_path / "p.csv", PROFILE_COLUMNS))
     for name in ("x_mm", "desired_depth_um", "measured_depth_um", "error_um"):
         assert np.array_equal(getattr(back, name), getattr(d, name)), name
 
@@ -159,4 +162,4 @@ def test_foreign_and_non_run_files(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "nope: no such file or directory" in capsys.readouterr().err
     (tmp_path / "empty").mkdir()
     assert main(["compare", str(tmp_path / "empty")]) == 2
-    assert "holds neither profile.csv nor summary.json" in capsys.readouterr().err
+    assert "holds neither a series (profile.csv, section.csv, series.csv) nor summary.json" in capsys.readouterr().err

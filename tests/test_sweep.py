@@ -104,7 +104,7 @@ def test_sweep_table_failure_interrupt_and_resume(tmp_path: Path, capsys: pytest
     assert bad["status"] == "failed" and "sensor" in bad["error"] and bad["max_abs_error_um"] is None
     # the same code path as `hilbridge run`: the sweep's row equals a direct run's summary exactly
     direct = run_experiment("linear-groove", compensation="deflection", transport=Transport.VIRTUAL,
-                            duration_s=DURATION_S, values={"bus.ceiling": 0.8}, seed=1, show_progress=False)
+                            duration_s=DURATION_S, settings={"bus.ceiling": 0.8}, seed=1).summary
     assert ok["profile_sha256"] == direct["profile_sha256"]
     assert ok["max_abs_error_um"] == pytest.approx(direct["max_abs_error_um"], rel=0, abs=0)
     saved = json.loads((out / ok["summary_path"]).read_text())

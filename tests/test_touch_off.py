@@ -55,8 +55,11 @@ def test_depth_law_backs_away_more_from_a_harder_start_contact(comp: str) -> Non
 def test_a_program_without_a_groove_still_gets_a_summary(tmp_path) -> None:  # type: ignore[no-untyped-def]
     from bridge.experiments.run import run_experiment
 
-    s = run_experiment("linear-groove", transport=Transport.DIRECT, values={"pmac.program": "touch-off"},
-                       duration_s=1.6, report_dir=tmp_path / "rep")
+    s = run_experiment("linear-groove", transport=Transport.DIRECT, settings={"pmac.program": "touch-off"},
+                       duration_s=1.6, report_dir=tmp_path / "rep").summary
     assert "no groove" in s["note"]
     assert any("touch-off found the surface" in e for e in s["events"])
-    assert not (tmp_path / "rep").exists()
+    # the report says so, with the run's settings, and draws no profile
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "the program cut no groove" in md and "`pmac.program` | `touch-off` | `--set`" in md
+    assert not list((tmp_path / "rep").glob("*.png"))

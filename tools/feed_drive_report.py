@@ -9,13 +9,15 @@ forming = ASPIF) and writes, in the paper's figure order:
 * ``feed_drive_velocity.png``    Fig. 10: velocity outputs, detail of the cruise
 * ``feed_drive_hemisphere.png``  §4: path speed on the hemisphere contours (``--hemisphere``)
 
-and prints the summaries as JSON (``--json FILE`` saves them). ``--sensitivity`` adds the
+into ``out/feed-drive/`` (``--out DIR``; ``--write-docs``: into docs/img, what a commit that updates
+the docs does), and prints the summaries as JSON (``--json FILE`` saves them). ``--sensitivity`` adds the
 table of structural alternatives (docs, §"Sensitivity"). ``--runtime node`` runs through
 ``bridge.rig.orchestrate.run_rig`` (python-can virtual buses, the node runtime) instead of the bus-free
 lock-step runner; the numbers are identical.
 
-    python tools/feed_drive_report.py                       # step runs, plots (~10 s)
-    python tools/feed_drive_report.py --hemisphere --sensitivity --json /tmp/fd.json
+    python tools/feed_drive_report.py                       # step runs, plots (~10 s) -> out/feed-drive/
+    python tools/feed_drive_report.py --hemisphere --sensitivity --json out/feed-drive/fd.json
+    python tools/feed_drive_report.py --hemisphere --write-docs    # refresh docs/img
 """
 
 from __future__ import annotations
@@ -30,34 +32,41 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
-
 from bridge.analysis.feed_drive import (
-    OSCILLATION_HIGHPASS_HZ,
-    _highpass,
     feed_drive_summary,
     hemisphere_summary,
     velocity_step_summary,
 )
+from bridge.experiments.doc_tools import DocToolError, add_output_args, output_dir
+from bridge.experiments.feed_drive import (
+    PRESETS,
+    hemisphere_series,
+    plot_hemisphere,
+    plot_positioning_error,
+    plot_static_torque,
+    plot_velocity,
+    plot_velocity_steps,
+    step_series,
+)
 from firmware_sim.base import ParamValue
-from firmware_sim.cascade import EXPERIMENT_VALUES, CascadeController, rig_params, run_bus_free
+from firmware_sim.cascade import CascadeController, rig_params, run_bus_free
 from firmware_sim.feed_drive import FeedDrive
 from protocols.feed_drive_wires import feed_drive_harness
 
-IMG = Path(__file__).resolve().parents[1] / "docs" / "img"
 LABEL = {"milling": "tuned for milling (K_PP 40, K_PV 60)", "forming": "tuned for ASPIF (K_PP 4, K_PV 15)"}
-COLOR = {"milling": "tab:blue", "forming": "tab:red"}
 Logs = dict[str, np.ndarray]
+#: One step per run (set by main; the runs take 1–3 s each).
+BAR: Any = None
 
 
 def run(values: Mapping[str, ParamValue], runtime: str = "bus-free") -> tuple[Logs, Logs, Any, float]:
     """(controller logs, drive logs, params, wall seconds) of one run."""
+    if BAR is not None:
+        BAR.update(1)
     h = feed_drive_harness()
     t0 = time.perf_counter()
     if runtime == "node":
@@ -80,7 +89,7 @@ def run(values: Mapping[str, ParamValue], runtime: str = "bus-free") -> tuple[Lo
 def step_runs(runtime: str) -> dict[str, dict[str, Any]]:
     out = {}
     for t in ("milling", "forming"):
-        c, d, p, wall = run({**EXPERIMENT_VALUES["feed-drive-step"], "pmac.tuning": t}, runtime)
+        c, d, p, wall = run({**PRESETS["feed-drive-step"], "pmac.tuning": t}, runtime)
         s = feed_drive_summary(c, d, p)
         s["wall_s"] = wall
         s["_params"] = p
@@ -103,15 +112,16 @@ def failsafe_runs(runtime: str) -> dict[str, dict[str, Any]]:
     for name, final in (("at_limit_6.66", 6.66), ("one_ulp_above", math.nextafter(6.66, 7.0))):
         c, d, p, _ = run({"pmac.tuning": "milling", "feed_drive.paper_load_final_nm": final}, runtime)
         s = feed_drive_summary(c, d, p)
-        out[name] = {"c": c, "d": d, "summary": {k: s[k] for k in ("stopped_by_failsafe", "fault_t_s", "halt_t_s",
+        out[name] = {"c": c, "d": d, "p": p, "summary": {k: s[k] for k in ("stopped_by_failsafe", "fault_t_s", "halt_t_s",
                                                                    "max_static_torque_nm", "end_t_s")}}
     return out
 
 
 def hemisphere_runs(runtime: str) -> dict[str, dict[str, Any]]:
+    """Both tunings on the hemisphere contours."""
     out = {}
     for t in ("milling", "forming"):
-        c, d, p, wall = run({**EXPERIMENT_VALUES["forming-hemisphere"], "pmac.tuning": t}, runtime)
+        c, d, p, wall = run({**PRESETS["forming-hemisphere"], "pmac.tuning": t}, runtime)
         s = hemisphere_summary(c, d, p)
         s["wall_s"] = wall
         out[t] = {"c": c, "d": d, "summary": s}
@@ -233,104 +243,24 @@ def oscillation_corners(steps: dict[str, dict[str, Any]]) -> list[dict[str, floa
     return rows
 
 
-# -- plots -----------------------------------------------------------------------------------
-def _common(c: Logs, d: Logs) -> tuple[np.ndarray, np.ndarray]:
-    n = min(len(c["t_s"]), len(d["t_s"]))
-    return np.arange(n), np.arange(n)
-
-
-def plot_load(steps: dict[str, dict[str, Any]], fs: dict[str, dict[str, Any]], path: Path) -> None:
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-    d = steps["milling"]["d"]
-    ax[0].plot(d["t_s"], d["x_static_torque_nm"], "k", label="static torque M_st (x)")
-    ax[0].axhline(6.66, color="tab:red", ls="--", lw=1, label="M_st,max = 6.66 N·m")
-    ax[0].axhline(5.39, color="gray", ls=":", lw=1, label="M_n = 5.39 N·m")
-    ax[0].set(xlim=(0, 0.6), ylim=(0, 8), xlabel="t [s]", ylabel="torque [N·m]", title="Fig. 7: technological torque")
-    ax[0].legend(loc="lower right", fontsize=8)
-    for name, style in (("at_limit_6.66", "-"), ("one_ulp_above", "--")):
-        r = fs[name]
-        c = r["c"]
-        ax[1].plot(c["t_s"], c["x_ref_mm"], style, label=f"x reference, final load {name.replace('_', ' ')}")
-    ax[1].axvline(0.2, color="gray", ls=":", lw=1)
-    ax[1].set(xlim=(0, 0.6), xlabel="t [s]", ylabel="x reference [mm]", title="failsafe: halt when M_st > 6.66 N·m")
-    ax[1].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_step_response(vs: dict[str, dict[str, Any]], path: Path) -> None:
-    fig, ax = plt.subplots(figsize=(7, 4))
-    for t, r in vs.items():
-        d = r["d"]
-        v = d["x_vel_mm_per_min"]
-        smooth = v - _highpass(v, float(np.median(np.diff(d["t_s"]))), OSCILLATION_HIGHPASS_HZ)
-        ax.plot((d["t_s"] - 0.01) * 1e3, smooth, color=COLOR[t], label=LABEL[t])
-        ax.plot((d["t_s"] - 0.01) * 1e3, v, color=COLOR[t], lw=0.4, alpha=0.4)
-    ax.axhline(240, color="gray", ls=":", lw=1)
-    ax.set(xlim=(-5, 200), xlabel="t after the step [ms]", ylabel="slide velocity [mm/min]",
-           title="Fig. 8: velocity step responses (240 mm/min step, velocity loop alone)")
-    ax.legend(fontsize=8, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_positioning_error(steps: dict[str, dict[str, Any]], path: Path) -> None:
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-    for t, r in steps.items():
-        c, d = r["c"], r["d"]
-        ic, idr = _common(c, d)
-        err = (c["x_ref_mm"][ic] - d["x_pos_mm"][idr]) * 1e3
-        ax[0 if t == "milling" else 1].plot(c["t_s"][ic], err, color=COLOR[t], label=LABEL[t])
-        ax[0 if t == "milling" else 1].set(xlim=(0, 1.5), xlabel="t [s]", ylabel="x_ref − x [µm]")
-        ax[0 if t == "milling" else 1].legend(fontsize=8)
-    fig.suptitle("Fig. 9: positioning error, 2 mm at 240 mm/min, paper load")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_velocity(steps: dict[str, dict[str, Any]], path: Path) -> None:
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-    for t, r in steps.items():
-        d = r["d"]
-        v = d["x_vel_mm_per_min"]
-        ax[0].plot(d["t_s"], v, color=COLOR[t], lw=0.6, label=LABEL[t])
-        hp = _highpass(v, float(np.median(np.diff(d["t_s"]))), OSCILLATION_HIGHPASS_HZ)
-        ax[1].plot(d["t_s"] * 1e3, hp, color=COLOR[t], lw=0.6, label=LABEL[t])
-    ax[0].set(xlim=(0, 0.7), xlabel="t [s]", ylabel="slide velocity [mm/min]", title="velocity outputs")
-    ax[1].set(xlim=(400, 420), xlabel="t [ms]", ylabel=f"velocity above {OSCILLATION_HIGHPASS_HZ:g} Hz [mm/min]",
-              title="Fig. 10: detail, the oscillation")
-    for a in ax:
-        a.legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-
-
-def plot_hemisphere(hemi: dict[str, dict[str, Any]], path: Path) -> None:
-    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
-    for t, r in hemi.items():
-        c, d = r["c"], r["d"]
-        ic, idr = _common(c, d)
-        sp = np.hypot(d["x_vel_mm_per_min"][idr], d["y_vel_mm_per_min"][idr])
-        ax[0].plot(c["t_s"][ic], sp, color=COLOR[t], lw=0.5, label=LABEL[t])
-        ax[1].plot(d["x_pos_mm"][idr], d["y_pos_mm"][idr], color=COLOR[t], lw=0.8, label=LABEL[t])
-    c = hemi["milling"]["c"]
-    ax[1].plot(c["x_ref_mm"], c["y_ref_mm"], "k:", lw=0.8, label="reference")
-    ax[0].set(xlabel="t [s]", ylabel="path speed |v_xy| [mm/min]", title="hemisphere contours: feed")
-    ax[1].set(xlabel="x [mm]", ylabel="y [mm]", aspect="equal", title="XY path")
-    for a in ax:
-        a.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+# -- plots (bridge/experiments/feed_drive.py draws them: the same figures `hilbridge run --report` makes) --
+def write_figures(steps: dict[str, dict[str, Any]], vs: dict[str, dict[str, Any]], fs: dict[str, dict[str, Any]],
+                  out: Path) -> None:
+    """Fig. 7–10 of the paper from the step, velocity-step and failsafe runs."""
+    step = [(LABEL[t], step_series(r["summary"]["_params"], r["c"], r["d"])) for t, r in steps.items()]
+    failsafe = [(f"x reference, final load {name.replace('_', ' ')}", step_series(r["p"], r["c"], r["d"]))
+                for name, r in fs.items()]
+    plot_static_torque(out / "feed_drive_load.png", step[:1], "paper load, milling", failsafe=failsafe, t_max_s=0.6)
+    plot_velocity_steps(out / "feed_drive_step_response.png",
+                        [(LABEL[t], r["d"]["t_s"], r["d"]["x_vel_mm_per_min"]) for t, r in vs.items()],
+                        240.0, 0.01)
+    plot_positioning_error(out / "feed_drive_positioning_error.png", step, "2 mm at 240 mm/min, paper load")
+    plot_velocity(out / "feed_drive_velocity.png", step, "2 mm at 240 mm/min, paper load", detail_s=(0.4, 0.42))
 
 
 def _jsonable(x: Any) -> Any:
     if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items() if k not in ("c", "d", "_params")}
+        return {k: _jsonable(v) for k, v in x.items() if k not in ("c", "d", "p", "_params")}
     if isinstance(x, list):
         return [_jsonable(v) for v in x]
     if isinstance(x, float):
@@ -339,21 +269,25 @@ def _jsonable(x: Any) -> Any:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global BAR
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--runtime", choices=("bus-free", "node"), default="bus-free")
     ap.add_argument("--hemisphere", action="store_true", help="also run forming-hemisphere (~20 s)")
     ap.add_argument("--sensitivity", action="store_true", help="also run the sensitivity table (~40 s)")
-    ap.add_argument("--img-dir", type=Path, default=IMG)
+    add_output_args(ap, "feed-drive")
     ap.add_argument("--json", type=Path, default=None, help="write the summaries here")
     args = ap.parse_args(argv)
-    args.img_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out = output_dir(args)
+    except DocToolError as exc:
+        print(f"feed_drive_report: error: {exc}", file=sys.stderr)
+        return 2
+    total = 6 + 2 * args.hemisphere + 2 * len(SENSITIVITY) * args.sensitivity
+    BAR = tqdm(total=total, desc="feed-drive runs", unit="run", file=sys.stderr, disable=args.quiet)
     steps = step_runs(args.runtime)
     vs = velocity_steps(args.runtime)
     fs = failsafe_runs(args.runtime)
-    plot_load(steps, fs, args.img_dir / "feed_drive_load.png")
-    plot_step_response(vs, args.img_dir / "feed_drive_step_response.png")
-    plot_positioning_error(steps, args.img_dir / "feed_drive_positioning_error.png")
-    plot_velocity(steps, args.img_dir / "feed_drive_velocity.png")
+    write_figures(steps, vs, fs, out)
     m, f = steps["milling"]["summary"], steps["forming"]["summary"]
     result: dict[str, Any] = {
         "step": {t: r["summary"] for t, r in steps.items()},
@@ -368,14 +302,17 @@ def main(argv: list[str] | None = None) -> int:
     }
     if args.hemisphere:
         hemi = hemisphere_runs(args.runtime)
-        plot_hemisphere(hemi, args.img_dir / "feed_drive_hemisphere.png")
+        plot_hemisphere(out / "feed_drive_hemisphere.png",
+                        [(LABEL[t], hemisphere_series(r["c"], r["d"])) for t, r in hemi.items()], "hemisphere contours")
         result["hemisphere"] = {t: r["summary"] for t, r in hemi.items()}
     if args.sensitivity:
         result["sensitivity"] = sensitivity(args.runtime)
+    BAR.close()
     text = json.dumps(_jsonable(result), indent=1)
     print(text)
     if args.json is not None:
         args.json.write_text(text)
+    print(f"figures in {out}", file=sys.stderr)
     return 0
 
 

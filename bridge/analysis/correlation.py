@@ -26,11 +26,15 @@ r ≈ +1 where the thesis lists −0.9989 (its z readout was the other way round
 
 from __future__ import annotations
 
+import csv
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import numpy.typing as npt
+
+from protocols.errors import HilbridgeError
 
 Arr = npt.NDArray[np.float64]
 
@@ -171,3 +175,19 @@ def correlation_csv(rows: Sequence[CorrelationRow]) -> str:
         label = row.label.replace('"', "'")
         lines.append(f'{row.key},"{label}",{row.r!r},{row.n},"{row.note}"')
     return "\n".join(lines) + "\n"
+
+
+class CorrelationFileError(HilbridgeError, ValueError):
+    """A file is not a correlation.csv of :func:`correlation_csv` (names the file)."""
+
+
+def read_correlation_csv(path: Path) -> list[CorrelationRow]:
+    """Inverse of :func:`correlation_csv`."""
+    try:
+        with path.open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        return [CorrelationRow(r["key"], r["variable"], float(r["r"]), int(r["points"]), r["note"]) for r in rows]
+    except OSError as exc:
+        raise CorrelationFileError(f"{path}: cannot read: {exc.strerror}") from exc
+    except (KeyError, ValueError) as exc:
+        raise CorrelationFileError(f"{path}: not a correlation.csv of `hilbridge report` ({exc!r})") from exc

@@ -22,7 +22,7 @@ from firmware_sim.trajectory import Phase
 OSCILLATION_HIGHPASS_HZ = 200.0
 
 
-def _highpass(x: npt.NDArray[np.float64], dt_s: float, corner_hz: float) -> npt.NDArray[np.float64]:
+def highpass(x: npt.NDArray[np.float64], dt_s: float, corner_hz: float) -> npt.NDArray[np.float64]:
     """Zero-phase 2nd-order Butterworth high-pass (applied forward and backward)."""
     from scipy import signal
 
@@ -41,19 +41,36 @@ def profile_hash_input(logs_controller: Mapping[str, npt.NDArray[np.float64]],
     (so a runtime that lets the drive run a sample longer hashes the same): time, true x/y/z
     slide position, controller torque commands. ``bridge.analysis.hashing.sha256_of_arrays(*these)``
     is the same hash as the summaries' ``profile_sha256``."""
-    ic, idr = _aligned(logs_controller, logs_drive)
+    ic, idr = aligned_indices(logs_controller, logs_drive)
     return (logs_controller["t_s"][ic], *(logs_drive[f"{a}_pos_mm"][idr] for a in AXES),
             *(logs_controller[f"{a}_torque_cmd_nm"][ic] for a in AXES))
 
 
 
-def _aligned(logs_controller: Mapping[str, npt.NDArray[np.float64]],
+def aligned_indices(logs_controller: Mapping[str, npt.NDArray[np.float64]],
              logs_drive: Mapping[str, npt.NDArray[np.float64]]) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.intp]]:
     """Indices of the common instants of the controller (servo) and drive (encoder) logs."""
     tc = np.round(logs_controller["t_s"] * 1e9).astype(np.int64)
     td = np.round(logs_drive["t_s"] * 1e9).astype(np.int64)
     _, ic, idr = np.intersect1d(tc, td, assume_unique=True, return_indices=True)
     return ic, idr
+
+
+def max_following_error_um(error_um: npt.NDArray[np.float64], phase: npt.NDArray[np.float64]) -> float:
+    """max |x_ref − x| (µm) from the move's start (the first instant not IDLE) to the end."""
+    moving = np.nonzero(phase != Phase.IDLE)[0]
+    start = int(moving[0]) if moving.size else 0
+    return float(np.max(np.abs(error_um[start:])))
+
+
+def oscillation_rms(v: npt.NDArray[np.float64], t_s: npt.NDArray[np.float64], select: npt.NDArray[np.bool_],
+                    corner_hz: float = OSCILLATION_HIGHPASS_HZ) -> float:
+    """RMS over ``select`` of ``v`` high-passed at ``corner_hz`` (zero-phase, :func:`highpass`);
+    NaN if nothing is selected."""
+    if not select.any():
+        return float("nan")
+    osc = highpass(v, float(np.median(np.diff(t_s))), corner_hz)
+    return float(np.sqrt(np.mean(osc[select] ** 2)))
 
 
 def feed_drive_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]],
@@ -78,7 +95,7 @@ def feed_drive_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]],
     """
     a = str(param_value(params, "pmac.move_axis"))
     target = float(param_value(params, "pmac.move_mm"))
-    ic, idr = _aligned(logs_controller, logs_drive)
+    ic, idr = aligned_indices(logs_controller, logs_drive)
     if ic.size < 3:
         raise ValueError("feed_drive_summary: the controller and drive logs share fewer than 3 instants")
     t = logs_drive["t_s"][idr]
@@ -88,12 +105,8 @@ def feed_drive_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]],
     x = logs_drive[f"{a}_pos_mm"][idr]
     v = logs_drive[f"{a}_vel_mm_per_min"][idr]
     halt = logs_controller["halt_t_s"]
-    moving = np.nonzero(phase != Phase.IDLE)[0]
-    start = int(moving[0]) if moving.size else 0
     err_um = (ref - x) * 1e3
     cruise = phase == Phase.CRUISE
-    dt = float(np.median(np.diff(t)))
-    osc = _highpass(v, dt, oscillation_hz)
     done = np.nonzero(phase == Phase.DONE)[0]
     sign = 1.0 if target >= 0 else -1.0
     over = float(max(0.0, np.max(sign * (x[done] - target)) * 1e3)) if done.size else float("nan")
@@ -102,10 +115,10 @@ def feed_drive_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]],
     return {
         "axis": a,
         "tuning": str(param_value(params, "pmac.tuning")),
-        "max_following_error_um": float(np.max(np.abs(err_um[start:]))),
+        "max_following_error_um": max_following_error_um(err_um, phase),
         "error_at_move_end_um": float(err_um[done[0]]) if done.size else float("nan"),
         "velocity_ripple_mm_per_min": float(np.sqrt(np.mean((v - vref)[cruise] ** 2))) if cruise.any() else float("nan"),
-        "velocity_oscillation_mm_per_min": float(np.sqrt(np.mean(osc[cruise] ** 2))) if cruise.any() else float("nan"),
+        "velocity_oscillation_mm_per_min": oscillation_rms(v, t, cruise, oscillation_hz),
         "overshoot_um": over,
         "steady_state_error_um": float(np.mean(x[final] - target) * 1e3),
         "stopped_by_failsafe": bool(halt.size),
@@ -132,7 +145,7 @@ def velocity_step_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]]
     t0 = float(param_value(params, "pmac.move_start_s"))
     t = logs_drive["t_s"]
     raw = logs_drive[f"{a}_vel_mm_per_min"]
-    chatter = _highpass(raw, float(np.median(np.diff(t))), OSCILLATION_HIGHPASS_HZ)
+    chatter = highpass(raw, float(np.median(np.diff(t))), OSCILLATION_HIGHPASS_HZ)
     v = (raw - chatter) / step
     after = t >= t0
     final = t >= t[-1] - final_window_s
@@ -160,7 +173,7 @@ def hemisphere_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]],
     (|v_xy| high-passed at ``oscillation_hz``, RMS: the surface-quality proxy)
     and ``radial_error_um`` (RMS and max of r − r_ref, r = √(x² + y²)); their means over the circles.
     """
-    ic, idr = _aligned(logs_controller, logs_drive)
+    ic, idr = aligned_indices(logs_controller, logs_drive)
     t = logs_drive["t_s"][idr]
     move = logs_controller["move"][ic]
     phase = logs_controller["phase"][ic]
@@ -169,9 +182,30 @@ def hemisphere_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]],
     rx, ry = logs_controller["x_ref_mm"][ic], logs_controller["y_ref_mm"][ic]
     speed = np.hypot(vx, vy)
     speed_ref = np.hypot(logs_controller["x_ref_vel_mm_per_min"][ic], logs_controller["y_ref_vel_mm_per_min"][ic])
-    dt = float(np.median(np.diff(t)))
-    osc = _highpass(speed, dt, oscillation_hz)
     r_err_um = (np.hypot(x, y) - np.hypot(rx, ry)) * 1e3
+    circles = circle_stats(t, move, phase, speed, speed_ref, r_err_um, oscillation_hz)
+    halt = logs_controller["halt_t_s"]
+    return {
+        "tuning": str(param_value(params, "pmac.tuning")),
+        "circles": circles,
+        **circle_means(circles),
+        "stopped_by_failsafe": bool(halt.size),
+        "profile_sha256": sha256_of_arrays(*profile_hash_input(logs_controller, logs_drive)),
+    }
+
+
+#: The per-circle numbers of :func:`hemisphere_summary` (each also as ``mean_<key>`` over the circles).
+CIRCLE_KEYS = ("speed_ripple_mm_per_min", "speed_oscillation_mm_per_min", "radial_error_rms_um",
+               "radial_error_max_um")
+
+
+def circle_stats(t_s: npt.NDArray[np.float64], move: npt.NDArray[np.float64], phase: npt.NDArray[np.float64],
+                 speed: npt.NDArray[np.float64], speed_ref: npt.NDArray[np.float64],
+                 radial_error_um: npt.NDArray[np.float64],
+                 oscillation_hz: float = OSCILLATION_HIGHPASS_HZ) -> list[dict[str, Any]]:
+    """The numbers of each circle (moves 2, 4, …) over its CRUISE phase (:func:`hemisphere_summary`),
+    from the aligned time, move, phase, path speed (mm/min) and radial error (µm)."""
+    osc = highpass(speed, float(np.median(np.diff(t_s))), oscillation_hz)
     circles = []
     for m in sorted({int(v) for v in move if v >= 2 and int(v) % 2 == 0}):
         sel = (move == m) & (phase == Phase.CRUISE)
@@ -181,15 +215,12 @@ def hemisphere_summary(logs_controller: Mapping[str, npt.NDArray[np.float64]],
             "move": m,
             "speed_ripple_mm_per_min": float(np.sqrt(np.mean((speed - speed_ref)[sel] ** 2))),
             "speed_oscillation_mm_per_min": float(np.sqrt(np.mean(osc[sel] ** 2))),
-            "radial_error_rms_um": float(np.sqrt(np.mean(r_err_um[sel] ** 2))),
-            "radial_error_max_um": float(np.max(np.abs(r_err_um[sel]))),
+            "radial_error_rms_um": float(np.sqrt(np.mean(radial_error_um[sel] ** 2))),
+            "radial_error_max_um": float(np.max(np.abs(radial_error_um[sel]))),
         })
-    keys = ("speed_ripple_mm_per_min", "speed_oscillation_mm_per_min", "radial_error_rms_um", "radial_error_max_um")
-    halt = logs_controller["halt_t_s"]
-    return {
-        "tuning": str(param_value(params, "pmac.tuning")),
-        "circles": circles,
-        **{f"mean_{k}": (float(np.mean([c[k] for c in circles])) if circles else float("nan")) for k in keys},
-        "stopped_by_failsafe": bool(halt.size),
-        "profile_sha256": sha256_of_arrays(*profile_hash_input(logs_controller, logs_drive)),
-    }
+    return circles
+
+
+def circle_means(circles: list[dict[str, Any]]) -> dict[str, float]:
+    """``mean_<key>`` of :data:`CIRCLE_KEYS` over the circles (NaN without any)."""
+    return {f"mean_{k}": (float(np.mean([c[k] for c in circles])) if circles else float("nan")) for k in CIRCLE_KEYS}

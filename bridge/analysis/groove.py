@@ -20,13 +20,16 @@ from __future__ import annotations
 from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
 from bridge.analysis.hashing import logs_hash, sha256_of_arrays
+from bridge.rig.config import Rig
 from bridge.runtime.node import TRAFFIC_WINDOW_NS
+from bridge.runtime.results import RunOutput
+from protocols.busload import bus_loads, frame_time_s
 from protocols.errors import HilbridgeError
 
 Arr = npt.NDArray[np.float64]
@@ -47,6 +50,13 @@ class RunData:
     predicted_deflection_um: tuple[Arr, Arr] | None = None
 
 
+class Named(Protocol):
+    """Anything with the experiment's name (an :class:`bridge.experiments.contract.Experiment`)."""
+
+    @property
+    def name(self) -> str: ...
+
+
 class NoGroove(HilbridgeError, ValueError):
     """The run never cut a groove (a program without one, or it stopped before its groove step)."""
 
@@ -59,7 +69,7 @@ def groove_window(pmac: Mapping[str, Arr]) -> tuple[int, int]:
     return int(inside[0]), int(inside[-1]) + 1
 
 
-def measure_profile(rig: Any, machine: Mapping[str, Arr], x_lo_mm: float, x_hi_mm: float) -> tuple[Arr, Arr]:
+def measure_profile(rig: Rig, machine: Mapping[str, Arr], x_lo_mm: float, x_hi_mm: float) -> tuple[Arr, Arr]:
     """(x_mm, measured depth µm) of the groove from the machine's final surface."""
     from firmware_sim.profilometer import Talysurf, measure_groove
 
@@ -70,7 +80,8 @@ def measure_profile(rig: Any, machine: Mapping[str, Arr], x_lo_mm: float, x_hi_m
     return prof.x_mm[sel], -prof.z_um[sel]
 
 
-def run_data(rig: Any, run: Any) -> RunData:
+def run_data(rig: Rig, run: RunOutput) -> RunData:
+    """The profile, error, deflections, forces and bus load of a groove run (module docstring)."""
     pmac = run.logs["pmac"]
     machine = run.logs["machine"]
     i0, i1 = groove_window(pmac)
@@ -108,7 +119,7 @@ def run_data(rig: Any, run: Any) -> RunData:
     return d
 
 
-def _pmac_k_n(rig: Any) -> float:
+def _pmac_k_n(rig: Rig) -> float:
     from firmware_sim.cutting import normal_stiffness_n_per_m
 
     p = rig.params
@@ -116,10 +127,8 @@ def _pmac_k_n(rig: Any) -> float:
                                     p.f("pmac.tilt_deg"))
 
 
-def bus_load_series(rig: Any, run: Any) -> dict[str, tuple[Arr, Arr]]:
+def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[Arr, Arr]]:
     """Load of every bus per 10 ms window of virtual time, from the frames nodes really sent."""
-    from protocols.busload import frame_time_s
-
     windows: dict[str, dict[int, float]] = defaultdict(lambda: defaultdict(float))
     for stats in run.stats.values():
         for bus, win, dlc, fd, ext, count in stats.get("traffic", []):
@@ -151,23 +160,40 @@ def peak_to_mean(t_s: Arr, f: Arr, rpm: float, t_from: float, t_to: float) -> fl
     return float(peaks.mean() / x[keep].mean())
 
 
+#: The groove's first and last this-many mm are left out of the error metrics: the
+#: profilometer's tilt fit and the ball's radius make the ends unrepresentative.
+END_MARGIN_MM = 0.2
+
+
+def core_mask(x_mm: Arr) -> npt.NDArray[np.bool_]:
+    """Where the error metrics are taken: x more than :data:`END_MARGIN_MM` inside both ends
+    (all of x for a groove shorter than twice the margin)."""
+    core = (x_mm > x_mm[0] + END_MARGIN_MM) & (x_mm < x_mm[-1] - END_MARGIN_MM)
+    return core if core.any() else np.ones(x_mm.shape, dtype=bool)
+
+
+def error_stats_um(x_mm: Arr, error_um: Arr) -> tuple[float, float]:
+    """(max |e|, rms e) in µm over :func:`core_mask`: the summary's ``max_abs_error_um`` and
+    ``rms_error_um``, and what the error plots' legends show."""
+    err = error_um[core_mask(x_mm)]
+    return float(np.max(np.abs(err))), float(np.sqrt(np.mean(err**2)))
+
+
 def profile_hash(d: RunData) -> str:
     """The profile hash of a groove run: SHA-256 of x and the measured depth (float64)."""
     return sha256_of_arrays(d.x_mm, d.measured_depth_um)
 
 
-def summarize(experiment: Any, rig: Any, run: Any) -> dict[str, Any]:
-    """The run's summary JSON (keys documented in docs/validation.md)."""
-    from protocols.busload import bus_loads
-
-    d = run_data(rig, run)
+def summarize(experiment: Named, rig: Rig, run: RunOutput, data: RunData | None = None) -> dict[str, Any]:
+    """The run's summary JSON (keys documented in docs/validation.md); ``data``: the run's
+    :func:`run_data` if the caller has it already."""
+    d = data if data is not None else run_data(rig, run)
     p = rig.params
     mode = str(p["pmac.compensation"])
-    # ignore the groove's first and last 0.2 mm: the profilometer's fit and the tool radius
-    core = (d.x_mm > d.x_mm[0] + 0.2) & (d.x_mm < d.x_mm[-1] - 0.2)
-    err = d.error_um[core] if core.any() else d.error_um
+    core = core_mask(d.x_mm)
+    max_err, rms_err = error_stats_um(d.x_mm, d.error_um)
     max_pred = float(np.max(d.predicted_deflection_um[1])) if d.predicted_deflection_um is not None else float("nan")
-    max_meas = float(np.max(d.measured_deflection_um[core])) if core.any() else float("nan")
+    max_meas = float(np.max(d.measured_deflection_um[core]))
     machine = run.logs["machine"]
     pmac = run.logs["pmac"]
     i0, i1 = groove_window(pmac)
@@ -185,8 +211,8 @@ def summarize(experiment: Any, rig: Any, run: Any) -> dict[str, Any]:
         "compensation": mode,
         "transport": run.transport.value,
         "seed": int(p["run.seed"]),
-        "max_abs_error_um": float(np.max(np.abs(err))),
-        "rms_error_um": float(np.sqrt(np.mean(err**2))),
+        "max_abs_error_um": max_err,
+        "rms_error_um": rms_err,
         "max_predicted_deflection_um": max_pred,
         "max_measured_deflection_um": max_meas,
         "multiplication_factor": (max_meas / max_pred) if mode == "pmac-only" and max_pred > 0 else None,

@@ -1,4 +1,4 @@
-"""Run reports: PNG plots in the thesis's style and a ``report.md`` summary.
+"""The groove figures, in the thesis's style (the report itself: bridge/experiments/reports.py).
 
 Plots (each with units and a legend):
 
@@ -12,7 +12,6 @@ Plots (each with units and a legend):
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -23,7 +22,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from bridge.analysis.groove import RunData
+from bridge.analysis.groove import END_MARGIN_MM, RunData, error_stats_um
 
 STYLE: dict[str, Any] = {"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 9, "legend.fontsize": 8}
 
@@ -49,13 +48,18 @@ def plot_profiles(path: Path, runs: Sequence[tuple[str, RunData]], title: str) -
 
 
 def plot_errors(path: Path, runs: Sequence[tuple[str, RunData]], title: str) -> None:
+    """Profile error along x; each legend gives max |e| and rms over the window the summary uses
+    (:func:`bridge.analysis.groove.error_stats_um`: the ends it leaves out are shaded)."""
     with plt.rc_context(STYLE):  # type: ignore[arg-type]
         fig, ax = plt.subplots(figsize=(7, 3.2))
         for label, d in runs:
-            ax.plot(d.x_mm, d.error_um, lw=1.0,
-                    label=f"{label}: max |e| {np.max(np.abs(d.error_um)):.1f} µm")
+            max_e, rms_e = error_stats_um(d.x_mm, d.error_um)
+            ax.plot(d.x_mm, d.error_um, lw=1.0, label=f"{label}: max |e| {max_e:.2f} µm, rms {rms_e:.2f} µm")
+        first = runs[0][1].x_mm
+        for lo, hi in ((first[0], first[0] + END_MARGIN_MM), (first[-1] - END_MARGIN_MM, first[-1])):
+            ax.axvspan(lo, hi, color="0.85", lw=0)
         ax.axhline(0, color="k", lw=0.6)
-        ax.set_xlabel("x along the groove [mm]")
+        ax.set_xlabel(f"x along the groove [mm] (shaded: the {END_MARGIN_MM:g} mm ends left out of max |e| and rms)")
         ax.set_ylabel("profile error (desired − measured depth) [µm]")
         ax.set_title(title)
         ax.legend(loc="best")
@@ -130,46 +134,3 @@ def plot_busload(path: Path, d: RunData, ceilings: Mapping[str, float]) -> None:
         ax.set_title("bus load per 10 ms window (dotted: ceiling)")
         ax.legend(loc="upper right")
         save_figure(fig, path)
-
-
-def write_report(out: Path, experiment: Any, rig: Any, run: Any, summary: Mapping[str, Any],
-                 reference: RunData | None = None) -> Path:
-    """Write every plot and ``report.md`` for one run into ``out``."""
-    from bridge.analysis.groove import run_data
-
-    out.mkdir(parents=True, exist_ok=True)
-    d = run_data(rig, run)
-    label = f"{summary.get('compensation', '')}".strip() or "run"
-    runs = [(label, d)] + ([("reference", reference)] if reference is not None else [])
-    title = f"{summary.get('experiment')} — {label}"
-    plot_profiles(out / "profile.png", runs, title)
-    plot_errors(out / "error.png", runs, title)
-    if d.forces:
-        plot_forces(out / "forces.png", d, title)
-        mid = float(summary.get("sim_time_s", 1.0)) * 0.75
-        plot_forces(out / "forces_detail.png", d, title, window_s=(mid, mid + 0.03))
-    if d.bus_load:
-        plot_busload(out / "busload.png", d, {b.name: b.ceiling for b in rig.harness.buses})
-    (out / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
-    md = [f"# {title}", "", "| quantity | value |", "|---|---|"]
-    for k, v in summary.items():
-        if isinstance(v, dict | list):
-            continue
-        md.append(f"| `{k}` | {_fmt(v)} |")
-    md += ["", "## Bus load (modelled from the harness, worst-case stuffing)", "",
-           "| bus | frames/s | load % | frames sent in the run |", "|---|---|---|---|"]
-    for bus, info in summary.get("bus_load", {}).items():
-        md.append(f"| {bus} | {info['frames_per_s']:.0f} | {100 * info['load']:.1f} | "
-                  f"{summary.get('frames', {}).get(bus, '')} |")
-    md += ["", "## Plots", ""]
-    for png in ("profile", "error", "forces", "forces_detail", "busload"):
-        if (out / f"{png}.png").exists():
-            md.append(f"![{png}]({png}.png)")
-    (out / "report.md").write_text("\n".join(md) + "\n")
-    return out / "report.md"
-
-
-def _fmt(v: Any) -> str:
-    if isinstance(v, float):
-        return f"{v:.4g}"
-    return str(v)

@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import warnings
 from pathlib import Path
 
 from bridge.cli.common import fail
-from bridge.experiments.reports import ReportError, compare_runs
+from bridge.experiments.reports import ReportError, ReportWarning, compare_runs
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -23,10 +24,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("ignore")  # truncation is reported once, by the loader
+            warnings.simplefilter("always", ReportWarning)
             md = compare_runs(args.runs, args.out, args.label)
     except ReportError as exc:
         return fail(str(exc))
+    for w in caught:
+        print(f"hilbridge: warning: {w.message}", file=sys.stderr)
     print(md)
     return 0

@@ -17,6 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bridge.cli.node",
     "bridge.cli.run",
     "bridge.cli.params",
+    "bridge.cli.config",
     "bridge.cli.hub",
     "bridge.cli.slcan_adapter",
     "bridge.cli.dbc",

@@ -26,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="experiment whose rig this node belongs to (default linear-groove)")
     add_param_args(p)
     p.add_argument("--out", type=Path, help="write logs (NAME.npz) and statistics (NAME.json) here")
-    p.add_argument("--progress", action="store_true", help="print 'progress T' lines (simulated seconds)")
+    p.add_argument("--progress", action="store_true",
+                   help="print 'ready' when on the bus, then 'progress T' lines (simulated seconds)")
     p.add_argument("--host-link", choices=["pty", "tcp", "both"], default=None,
                    help="pmac only: serve its PMAC-style ASCII host link on a pseudo-terminal (first stdout line "
                         "'pty: /dev/pts/N') and/or loopback TCP ('tcp: 127.0.0.1:N'); sets pmac.autostart=false "
@@ -109,6 +110,8 @@ def cmd_node(args: argparse.Namespace) -> int:
                 return fail(str(exc))
             if args.host_link_pace > 0:
                 Pacer(rt.call_soon, lambda: rt.t_done_ns, args.host_link_pace).start()
+        if args.progress:  # built and on its buses: what the orchestrator's start-up progress counts
+            print("ready", flush=True)
         try:
             rt.run(progress)
         except KeyboardInterrupt:

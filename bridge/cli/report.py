@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
 import warnings
 from pathlib import Path
 
 from bridge.cli.common import fail
-from bridge.experiments.reports import ReportError, report_recording
+from bridge.experiments.reports import ReportError, ReportWarning, report_recording
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -20,10 +21,13 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def cmd_report(args: argparse.Namespace) -> int:
     try:
-        with warnings.catch_warnings():
+        with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("ignore")  # truncation is reported by _usable_run, once
+            warnings.simplefilter("always", ReportWarning)
             md = report_recording(args.recording, args.out)
     except ReportError as exc:
         return fail(str(exc))
+    for w in caught:
+        print(f"hilbridge: warning: {w.message}", file=sys.stderr)
     print(md)
     return 0

@@ -35,7 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", type=Path, required=True, metavar="DIR", help="results directory")
     p.add_argument("--plots", type=Path, default=None, metavar="DIR", help="where the PNGs go (default DIR/plots)")
     p.add_argument("--metric", action="append", default=[], metavar="KEY",
-                   help="summary key to plot (repeatable; default: the error, deflection and force keys)")
+                   help="summary key to plot (repeatable; default: the experiment's main numbers, e.g. the "
+                        "profile errors of a groove or the positioning error and oscillation of feed-drive-step)")
     p.add_argument("--duration", type=float, default=None, metavar="SECONDS",
                    help="stop every run after this much simulated time")
     p.add_argument("--resume", action="store_true", help="skip runs already finished in --out")

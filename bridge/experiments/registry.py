@@ -1,98 +1,144 @@
-"""The experiments ``hilbridge run`` knows, and the rig each one runs on.
+"""The experiments ``hilbridge`` knows, and building the rig of one with the user's settings.
 
-An experiment is a rig (devices + harness) plus parameter values (the motion program,
-the compensation mode). Everything else is an ordinary rig parameter (``--set``).
+Each family module defines its experiments (:class:`bridge.experiments.contract.Experiment`);
+this module only lists them. A rig is built from, in increasing precedence: the parameters'
+defaults, the experiment's presets, the config file (``--config``), the explicit settings
+(``--set``, the options ``--compensation``/``--tuning``/``--tool``, ``--duration``) and the seed.
+An option and a ``--set`` of the same parameter that disagree are refused, naming both; so is an
+option the experiment does not take, and an unknown key (with the nearest known ones).
 """
 
 from __future__ import annotations
 
+import difflib
 import enum
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+from bridge.experiments import feed_drive, large_groove, thesis_grooves
+from bridge.experiments.contract import Compensation, Experiment, Options, Tuning, option_text
 from bridge.recording.reader import Recording
 from bridge.recording.reader import load_recording as read_recording
-from bridge.rig.config import Rig, make_rig
-from bridge.rig.specs import FEED_DRIVE_RIG, LARGE_GROOVE_RIG, THESIS_RIG, RigSpec
+from bridge.rig.config import Rig, make_rig, read_config
 from firmware_sim.base import ParamError, ParamValue
 
+__all__ = ["EXPERIMENTS", "Compensation", "Experiment", "RigSettings", "Tuning", "build_rig", "experiment",
+           "experiment_rig", "load_recording"]
 
-class Compensation(enum.Enum):
-    NONE = "none"
-    DEPTH = "depth"
-    DEFLECTION = "deflection"
-    PMAC_ONLY = "pmac-only"
+EXPERIMENTS: dict[str, Experiment] = {
+    e.name: e for e in (*thesis_grooves.EXPERIMENTS, *large_groove.EXPERIMENTS, *feed_drive.EXPERIMENTS)
+}
+
+#: Settings with their own flag, which ``--set`` may not give a different value.
+FLAG_KEYS: Mapping[str, str] = {"run.seed": "--seed", "pmac.stop_after_s": "--duration"}
+
+
+def experiment(name: str) -> Experiment:
+    """The experiment called ``name``; ParamError naming the nearest ones otherwise."""
+    if name in EXPERIMENTS:
+        return EXPERIMENTS[name]
+    near = difflib.get_close_matches(name, list(EXPERIMENTS), n=2, cutoff=0.5)
+    hint = f"; did you mean {' or '.join(near)}?" if near else ""
+    raise ParamError(f"unknown experiment {name!r}{hint} (known: {', '.join(EXPERIMENTS)})")
+
+
+def _experiments_taking(option: str) -> list[str]:
+    return [n for n, e in EXPERIMENTS.items() if option in e.options]
 
 
 @dataclass(frozen=True)
-class Experiment:
-    name: str
-    spec: RigSpec
-    values: Mapping[str, ParamValue] = field(default_factory=dict)
-    description: str = ""
-    kind: str = "groove"  # which summary applies
+class RigSettings:
+    """Everything a user gave to make one run's rig (what a report calls its settings)."""
+
+    experiment: str
+    options: Options = field(default_factory=Options)
+    sets: Mapping[str, ParamValue] = field(default_factory=dict)
+    config: Path | None = None
+    seed: int | None = None
+    duration_s: float | None = None
 
 
-def _feed_values(name: str) -> dict[str, ParamValue]:
-    from firmware_sim.cascade import EXPERIMENT_VALUES
+def build_rig(settings: RigSettings) -> tuple[Rig, dict[str, Any]]:
+    """The validated rig of ``settings`` and a record of where each setting came from:
+    ``{"options": …, "option_values": …, "presets": …, "config": {"file", "values"} | None, "set": …,
+    "seed": …, "seed_from": …, "duration_s": …}`` (the ``settings`` entry of a summary): the options
+    given, the parameters they set, the experiment's presets, the config file's values, the
+    ``--set`` values (each as the rig holds it), the effective seed and where it came from
+    (``--seed``, ``--set``, ``--config`` or ``default``), and ``--duration``. A preset overridden by the
+    config file or ``--set`` appears in both; the later one is what ran."""
+    exp = experiment(settings.experiment)
+    given = settings.options.given()
+    for opt in given:
+        if opt not in exp.options:
+            takers = _experiments_taking(opt)
+            alt = f"; {exp.name} takes {', '.join(Options.FLAGS[o] for o in exp.options)}" if exp.options else ""
+            raise ParamError(f"{Options.FLAGS[opt]} applies to {', '.join(takers)}, not {exp.name}{alt}")
+    probe = make_rig(exp.spec)  # the declarations, to compare the user's values as the rig would hold them
+    for key in settings.sets:
+        if key not in probe.params.decls:
+            elsewhere = [n for n, e in EXPERIMENTS.items() if key in {p.key for p in e.spec.declarations()}]
+            if elsewhere:
+                raise ParamError(f"{key} is not a parameter of {exp.name}'s rig: it belongs to "
+                                 f"{', '.join(elsewhere)} (see `hilbridge params --all`)")
+            probe.params.set(key, settings.sets[key])  # raises: unknown key, with the nearest ones
+    conflicts = [(Options.FLAGS[opt], value, exp.options[opt]) for opt, value in given.items()]
+    if settings.seed is not None:
+        conflicts.append(("--seed", str(settings.seed), "run.seed"))
+    if settings.duration_s is not None:
+        conflicts.append(("--duration", str(settings.duration_s), "pmac.stop_after_s"))
+    for flag, value, key in conflicts:
+        if key in settings.sets and not _same(probe, key, settings.sets[key], value):
+            raise ParamError(f"{flag} {value} and --set {key}={settings.sets[key]} disagree: give one of them")
+    preset = exp.presets(settings.options, settings.sets)
+    explicit: dict[str, ParamValue] = {**preset.explicit, **settings.sets}
+    if settings.duration_s is not None:
+        if not settings.duration_s > 0:
+            raise ParamError(f"--duration must be > 0 s, got {settings.duration_s}")
+        explicit["pmac.stop_after_s"] = settings.duration_s
+    rig = make_rig(exp.spec, presets=preset.presets, config=settings.config, values=explicit,
+                   seed=settings.seed, experiment=exp.name)
+    p = rig.params
+    config = None
+    if settings.config is not None:
+        config = {"file": str(settings.config), "values": {k: p[k] for k in read_config(settings.config) if k in p}}
+    record: dict[str, Any] = {
+        "options": dict(given),
+        "option_values": {k: p[k] for k in preset.explicit if k not in settings.sets},
+        "presets": {k: probe.params.decls[k].validate(v) for k, v in preset.presets.items()},
+        "config": config,
+        "set": {k: p[k] for k in settings.sets},
+        "seed": int(p["run.seed"]),
+        "seed_from": ("--seed" if settings.seed is not None else "--set" if "run.seed" in settings.sets
+                      else "--config" if config is not None and "run.seed" in config["values"] else "default"),
+        "duration_s": settings.duration_s,
+    }
+    return rig, record
 
-    return dict(EXPERIMENT_VALUES[name])
 
-EXPERIMENTS: dict[str, Experiment] = {
-    "linear-groove": Experiment("linear-groove", THESIS_RIG, {"pmac.program": "linear-groove"},
-                                "linear slotting cut, depth ramp (§5.2)"),
-    "sine-groove-1": Experiment("sine-groove-1", THESIS_RIG, {"pmac.program": "sine-groove-1"},
-                                "one-period modified sine groove (§5.3.1)"),
-    "sine-groove-2": Experiment("sine-groove-2", THESIS_RIG, {"pmac.program": "sine-groove-2"},
-                                "two-period modified sine groove (§5.3.2)"),
-    "feed-drive-step": Experiment("feed-drive-step", FEED_DRIVE_RIG, {}, "2 mm step of a Haas feed axis "
-                                  "(Tera et al. 2014)", kind="feed-drive-step"),
-    "forming-hemisphere": Experiment("forming-hemisphere", FEED_DRIVE_RIG, {}, "circular XY contours at "
-                                     "equal Z steps (incremental forming)", kind="forming-hemisphere"),
-    "large-groove": Experiment("large-groove", LARGE_GROOVE_RIG, {}, "large groove (§5.7): --tool 3.0mm rough "
-                               "pass along x, --tool 0.8mm finish sweep of γ", kind="large-groove"),
-}
+def _same(probe: Rig, key: str, a: ParamValue, b: ParamValue) -> bool:
+    decl = probe.params.decls[key]
+    return decl.validate(a) == decl.validate(b)
 
 
 def experiment_rig(
     name: str,
     *,
-    compensation: str | None = None,
+    compensation: str | enum.Enum | None = None,
+    tuning: str | enum.Enum | None = None,
+    tool: str | None = None,
     config: Path | str | None = None,
     values: Mapping[str, ParamValue] | None = None,
     seed: int | None = None,
     duration_s: float | None = None,
-    tool: str | None = None,
 ) -> Rig:
-    """The validated rig of experiment ``name`` with the user's settings applied."""
-    if name not in EXPERIMENTS:
-        raise ParamError(f"unknown experiment {name!r} (known: {', '.join(sorted(EXPERIMENTS))})")
-    exp = EXPERIMENTS[name]
-    # precedence: defaults < the experiment's presets < the config file < explicit settings
-    # (so a node process started from a whole-rig config runs exactly that rig)
-    presets: dict[str, ParamValue] = dict(exp.values)
-    merged: dict[str, ParamValue] = {}
-    if exp.spec is FEED_DRIVE_RIG:
-        presets.update(_feed_values(name))
-        if compensation is not None:
-            raise ParamError(f"{name} has no --compensation (it is the feed-drive rig); use --tuning milling|forming")
-    elif compensation is not None:
-        merged["pmac.compensation"] = Compensation(compensation).value
-    if exp.spec is LARGE_GROOVE_RIG:
-        from bridge.experiments.large_groove import check_compensation, large_groove_values
-
-        check_compensation(compensation)
-        (presets if tool is None else merged).update(large_groove_values(tool, values or {}))
-    elif tool is not None:
-        raise ParamError(f"--tool applies to the large-groove experiment only, not {name}")
-    merged.update(values or {})
-    if duration_s is not None:
-        if not duration_s > 0:
-            raise ParamError(f"--duration must be > 0 s, got {duration_s}")
-        merged["pmac.stop_after_s"] = duration_s
-    return make_rig(exp.spec, presets=presets, config=config, values=merged, seed=seed, experiment=name)
+    """The validated rig of experiment ``name`` with the user's settings applied (:func:`build_rig`)."""
+    options = Options(option_text(compensation), option_text(tuning), tool)
+    settings = RigSettings(name, options, dict(values or {}), Path(config) if config is not None else None, seed,
+                           duration_s)
+    return build_rig(settings)[0]
 
 
 def load_recording(path: str | os.PathLike[str]) -> Recording:

@@ -1,106 +1,129 @@
-"""The experiments ``hilbridge run`` knows, and what a run reports.
+"""Running an experiment end to end: rig, run, summary, recording, report.
 
-An experiment is a rig (devices + harness) plus parameter values (the motion program,
-the compensation mode). Everything else is an ordinary rig parameter (``--set``).
+:func:`run_experiment` is what ``hilbridge run`` and ``hilbridge sweep`` call, and the Python
+API (``from bridge import run_experiment``, docs/python-api.md). The summary is complete (and
+written, when asked) before any report is drawn: a figure that fails costs that figure only.
 """
 
 from __future__ import annotations
 
 import contextlib
+import enum
+import json
 import sys
 from collections.abc import Mapping
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from bridge.analysis import feed_drive
-from bridge.experiments.registry import EXPERIMENTS, Experiment, experiment_rig
+from bridge.experiments.contract import Options, Summary, option_text
+from bridge.experiments.registry import RigSettings, build_rig, experiment
+from bridge.experiments.reports import write_report
+from bridge.provenance import software
+from bridge.recording.mcap_io import terminate_as_interrupt
+from bridge.recording.recorder import RunRecorder
 from bridge.rig.config import Rig
+from bridge.rig.hardware import Hardware
 from bridge.rig.orchestrate import run_rig
-from bridge.rig.specs import FEED_DRIVE_RIG
-from bridge.runtime.results import RunOutput
+from bridge.runtime.realtime import RealtimeOptions, realtime_summary
+from bridge.runtime.results import Logs, RunOutput
 from bridge.transports.busmap import Transport
-from firmware_sim.base import ParamValue
+from firmware_sim.base import ParamError, ParamValue
+from protocols.busload import check_harness
+
+
+@dataclass(frozen=True)
+class ExperimentRun:
+    """What :func:`run_experiment` returns: the summary, and everything it was computed from."""
+
+    #: the run's summary (what ``hilbridge run`` prints; keys in the experiment's docs)
+    summary: Summary
+    #: the rig that ran (``rig.params``: every parameter's value)
+    rig: Rig
+    #: every node's logs and runtime statistics
+    output: RunOutput
+    #: report.md, when a report was asked for
+    report: Path | None = None
+
+    @property
+    def logs(self) -> dict[str, Logs]:
+        """Node name -> log name -> numpy array (``logs["pmac"]["loop_t_s"]``)."""
+        return self.output.logs
+
+
+def _transport(value: Transport | str) -> Transport:
+    if isinstance(value, Transport):
+        return value
+    try:
+        return Transport(value)
+    except ValueError:
+        raise ParamError(f"transport {value!r} is not one of {', '.join(t.value for t in Transport)}") from None
 
 
 def run_experiment(
     name: str,
     *,
-    compensation: str | None = None,
-    tuning: str | None = None,
+    compensation: str | enum.Enum | None = None,
+    tuning: str | enum.Enum | None = None,
     tool: str | None = None,
-    transport: Transport = Transport.AUTO,
+    transport: Transport | str = Transport.AUTO,
     duration_s: float | None = None,
     config: Path | str | None = None,
-    values: Mapping[str, ParamValue] | None = None,
+    settings: Mapping[str, ParamValue] | None = None,
     seed: int | None = None,
-    report_dir: Path | None = None,
-    record: Path | None = None,
+    report_dir: Path | str | None = None,
+    summary_path: Path | str | None = None,
+    record: Path | str | None = None,
     hub_address: tuple[str, int] | None = None,
-    show_progress: bool = True,
-    realtime: Any = False,
-    hardware: Any = None,
-) -> dict[str, Any]:
-    """Run an experiment end to end and return its summary.
+    show_progress: bool = False,
+    realtime: bool | RealtimeOptions = False,
+    hardware: Hardware | None = None,
+) -> ExperimentRun:
+    """Run experiment ``name`` end to end; return its summary and logs.
 
-    ``realtime``: every node in its own process on the wall clock (True or a
-    :class:`bridge.runtime.realtime.RealtimeOptions`, bridge/runtime/realtime.py);
-    ``hardware``: a :class:`bridge.rig.hardware.Hardware` mapping devices to interfaces or
-    ``external``; the summary then has a ``realtime`` entry per node.
+    ``compensation`` / ``tuning`` / ``tool``: the experiment's options (strings, or
+    :class:`~bridge.experiments.contract.Compensation` / :class:`~bridge.experiments.contract.Tuning`);
+    ``transport``: ``"auto"`` (vcan0 if present, else a hub started here), ``"virtual"`` (one
+    process), ``"hub"``, ``"socketcan"``, ``"direct"``, or a :class:`~bridge.transports.busmap.Transport`;
+    ``duration_s``: stop after this much simulated time; ``config``: a rig TOML; ``settings``:
+    parameter values by key (``{"daq.sample_hz": 752}``, as ``--set``); ``report_dir``: write
+    figures and report.md there; ``summary_path``: write the summary JSON there (before the
+    report); ``record``: an MCAP recording of every frame, signal and log; ``realtime``: every
+    node in its own process on the wall clock (True or a
+    :class:`~bridge.runtime.realtime.RealtimeOptions`); ``hardware``: which devices run on which
+    interfaces or are external (real time only).
+
+    Raises ParamError for bad settings (one line naming the setting) and RunError for a run
+    that failed (naming the node and what it said).
     """
-    vals = dict(values or {})
-    if tuning is not None:
-        vals["pmac.tuning"] = tuning
-    rig = experiment_rig(name, compensation=compensation, config=config, values=vals, seed=seed,
-                         duration_s=duration_s, tool=tool)
-    from protocols.busload import check_harness
-
+    rig, record_of_settings = build_rig(RigSettings(
+        name, Options(option_text(compensation), option_text(tuning), tool), dict(settings or {}),
+        Path(config) if config is not None else None, seed, duration_s))
+    exp = experiment(rig.experiment)
     check_harness(rig.harness)
-    bar = _progress_bar(rig, name, show_progress)
+    bar = _RunProgress(rig.experiment, exp.duration_s(rig.params), len(rig.spec.devices)) if show_progress else None
     recorder = None
     stop_signals: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
-    if record is not None:
-        from bridge.recording.mcap_io import terminate_as_interrupt
-        from bridge.recording.recorder import RunRecorder
-
-        recorder = RunRecorder(record, rig, experiment=name)
+    record_path = Path(record) if record is not None else None
+    if record_path is not None:
+        recorder = RunRecorder(record_path, rig, experiment=exp.name)
         stop_signals = terminate_as_interrupt()  # SIGTERM unwinds like Ctrl-C: the file gets closed
     with stop_signals:
         try:
-            out = run_rig(rig, transport, progress=bar.update_to if bar else None,
+            out = run_rig(rig, _transport(transport), progress=bar.update_to if bar else None,
+                          on_node_ready=bar.node_ready if bar else None,
                           on_frame=recorder.on_frame if recorder else None, hub_address=hub_address,
                           realtime=realtime, hardware=hardware if realtime else None)
             if bar is not None:
                 bar.close()
-                bar = None
-            external = [n for n in rig.spec.devices if n not in out.logs]
-            from bridge.analysis.groove import NoGroove
-
-            try:
-                summary = summarize_any(EXPERIMENTS[name], rig, out)
-            except NoGroove:
-                # e.g. pmac.program=touch-off: the run is fine, there is just no profile to judge
-                summary = {"experiment": name, "program": str(rig.params["pmac.program"]),
-                           "compensation": str(rig.params["pmac.compensation"]), "transport": out.transport.value,
-                           "seed": int(rig.params["run.seed"]), "sim_time_s": out.sim_time_s,
-                           "wall_time_s": out.wall_time_s,
-                           "note": "the program cut no groove: no profile summary (and no --report)",
-                           "events": [f"{t:.4f} s {text}" for t, text in out.stats["pmac"].get("notes", [])]}
-                report_dir = None
-            except KeyError:
-                if not external:
-                    raise
-                summary = {"experiment": name, "transport": out.transport.value, "sim_time_s": out.sim_time_s,
-                           "wall_time_s": out.wall_time_s, "note": "no groove summary: it needs the logs of "
-                           f"{', '.join(external)}, played by a real device"}
-            if external:
-                summary["external"] = external
+            summary = exp.summary_of(rig, out)
+            summary["settings"] = record_of_settings
+            summary["software"] = software()
             if realtime:
-                from bridge.runtime.realtime import realtime_summary
-
                 summary["realtime"] = realtime_summary(out.stats)
             if recorder is not None:
+                summary["recording"] = str(record_path)
                 recorder.finish(out, summary)
-                summary["recording"] = str(record)
         except BaseException as exc:
             if recorder is not None:  # an interrupted or failed run: close the file validly
                 recorder.abort(f"{type(exc).__name__}: {exc}")
@@ -108,71 +131,64 @@ def run_experiment(
         finally:
             if bar is not None:
                 bar.close()
-    if report_dir is not None and EXPERIMENTS[name].kind == "large-groove":
-        from bridge.experiments.large_groove import write_report as write_large_groove_report
-
-        write_large_groove_report(report_dir, EXPERIMENTS[name], rig, out, summary)
-        summary["report"] = str(report_dir / "report.md")
-    elif report_dir is not None:
-        from bridge.analysis.report import write_report
-
-        write_report(report_dir, EXPERIMENTS[name], rig, out, summary)
-        summary["report"] = str(report_dir / "report.md")
-    return summary
+    if summary_path is not None:
+        write_summary(Path(summary_path), summary)
+    report = None
+    if report_dir is not None:
+        report = write_report(exp, Path(report_dir), rig, out, summary)
+        summary["report"] = str(report)
+        if summary_path is not None:
+            write_summary(Path(summary_path), summary)
+    return ExperimentRun(summary, rig, out, report)
 
 
-def summarize_any(exp: Experiment, rig: Rig, out: RunOutput) -> dict[str, Any]:
-    """The summary of a run of any experiment."""
-    if exp.kind == "groove":
-        from bridge.analysis.groove import summarize
-
-        return summarize(exp, rig, out)
-    if exp.kind == "large-groove":
-        from bridge.experiments.large_groove import summarize as summarize_large_groove
-
-        return summarize_large_groove(exp, rig, out)
-    fn = feed_drive.feed_drive_summary if exp.kind == "feed-drive-step" else feed_drive.hemisphere_summary
-    summary: dict[str, Any] = {"experiment": exp.name, "tuning": str(rig.params["pmac.tuning"]),
-                               "transport": out.transport.value, "seed": int(rig.params["run.seed"])}
-    summary.update(fn(out.logs["pmac"], out.logs["feed_drive"], rig.params))
-    summary.update({"sim_time_s": out.sim_time_s, "wall_time_s": out.wall_time_s,
-                    "frames": {n: s.get("frames_by_bus", {}) for n, s in out.stats.items()}})
-    return summary
+def write_summary(path: Path, summary: Mapping[str, Any]) -> None:
+    """The summary as JSON (what ``hilbridge run`` prints)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
 
 
-class _Bar:
-    def __init__(self, total: float, desc: str) -> None:
+class _RunProgress:
+    """Progress of one run on stderr: the nodes starting, then the simulated time.
+
+    The simulation's bar starts at its first progress report, so its rate and ETA count only
+    the simulation, not the node processes' start-up.
+    """
+
+    def __init__(self, name: str, total_s: float, nodes: int) -> None:
+        self.name = name
+        self.total_s = round(total_s, 3)
+        self.nodes = nodes
+        self._start: Any = None
+        self._bar: Any = None
+        self._ready = 0
+
+    def node_ready(self, node: str) -> None:
         from tqdm import tqdm
 
-        self._bar = tqdm(total=round(total, 3), desc=desc, unit="sim s", file=sys.stderr,
-                         bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s [{elapsed}<{remaining}]")
+        if self._bar is not None:
+            return
+        if self._start is None:
+            self._start = tqdm(total=self.nodes, desc=f"{self.name}: starting nodes", unit="node", file=sys.stderr,
+                               bar_format="{desc} {n_fmt}/{total_fmt} [{elapsed}]{postfix}")
+        self._ready += 1
+        self._start.set_postfix_str(node, refresh=False)
+        self._start.update(1)
 
     def update_to(self, t_s: float) -> None:
-        self._bar.n = min(round(t_s, 3), self._bar.total)
+        from tqdm import tqdm
+
+        if self._bar is None:
+            if self._start is not None:
+                self._start.close()
+                self._start = None
+            self._bar = tqdm(total=self.total_s, desc=self.name, unit="sim s", file=sys.stderr,
+                             bar_format="{l_bar}{bar}| {n:.2f}/{total:.2f} sim s [{elapsed}<{remaining}]")
+        self._bar.n = min(round(t_s, 3), self.total_s)
         self._bar.refresh()
 
     def close(self) -> None:
-        self._bar.close()
-
-
-def _progress_bar(rig: Rig, name: str, show: bool) -> _Bar | None:
-    if not show:
-        return None
-    total = expected_duration_s(rig)
-    return _Bar(total, name)
-
-
-def expected_duration_s(rig: Rig) -> float:
-    """Simulated length of the run (for the progress bar)."""
-    if rig.spec is FEED_DRIVE_RIG:
-        from firmware_sim.cascade import run_duration_s
-
-        d = run_duration_s(rig.params)
-    else:
-        from firmware_sim.pmac import program_duration_s
-
-        d = program_duration_s(rig.params)
-    stop = rig.params.get("pmac.stop_after_s")
-    if isinstance(stop, int | float) and stop > 0:
-        d = min(d, float(stop))
-    return d
+        for b in (self._start, self._bar):
+            if b is not None:
+                b.close()
+        self._start = self._bar = None

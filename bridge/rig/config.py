@@ -17,7 +17,7 @@ An unknown key or an out-of-range value is refused, naming the key and the range
 from __future__ import annotations
 
 import tomllib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -52,6 +52,35 @@ def parse_sets(items: Iterable[str]) -> dict[str, str]:
     return out
 
 
+#: The top-level table of a config file that is not parameters: which device runs on which
+#: interface, or is external (bridge/rig/hardware.py reads it).
+HARDWARE_TABLE = "hardware"
+
+
+def read_toml(path: Path | str) -> dict[str, Any]:
+    """The TOML table of a config file; ParamError for a missing or invalid file."""
+    path = Path(path)
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError:
+        raise ParamError(f"config file {path} does not exist") from None
+    except IsADirectoryError:
+        raise ParamError(f"config file {path} is a directory") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ParamError(f"config file {path} is not valid TOML: {exc}") from None
+
+
+def read_config(path: Path | str) -> dict[str, ParamValue]:
+    """The parameter values of a config file, flat (``seed`` = ``run.seed``; the ``[hardware]``
+    table is left to :mod:`bridge.rig.hardware`)."""
+    table = read_toml(path)
+    table.pop(HARDWARE_TABLE, None)
+    if "seed" in table:
+        table["run.seed"] = table.pop("seed")
+    return flatten(table)
+
+
 @dataclass
 class Rig:
     """Validated parameters and the harness they imply."""
@@ -73,6 +102,42 @@ class Rig:
         lines = [f"# hilbridge rig {self.spec.name}"]
         for k, v in sorted(self.params.as_dict().items()):
             lines.append(f'"{k}" = {_toml_value(v)}')
+        return "\n".join(lines) + "\n"
+
+
+    def config_toml(self, header: Sequence[str] = (), *, changed_only: bool = False) -> str:
+        """The rig as a commented config file (``--config`` reads it back to this rig).
+
+        Nested tables (``[pmac]``, ``[bus.sensor]``), each key after a comment with its unit,
+        range and meaning. Device seeds that follow ``run.seed`` are left out (they follow it
+        again when read back, also under another ``--seed``). ``changed_only``: only the values
+        that differ from the parameters' defaults. ``header``: comment lines to begin with.
+        """
+        values = self.params.as_dict()
+        seed = values.get("run.seed")
+        keys = [k for k in sorted(values) if not (k.endswith(".seed") and k != "run.seed" and values[k] == seed)]
+        if changed_only:
+            keys = [k for k in keys if values[k] != self.params.decls[k].default]
+        lines = [f"# {h}" if h else "#" for h in header]
+        # a key that is also a table's name (daq.capture and daq.capture.*) cannot sit in that
+        # table: it goes first, as one quoted key (flattened back to the same dotted key)
+        prefixes = {k.rpartition(".")[0] for k in values}
+        tables: dict[str, list[tuple[str, str]]] = {}
+        for k in keys:
+            table, _, leaf = k.rpartition(".")
+            if k in prefixes:
+                tables.setdefault("", []).append((k, f'"{k}"'))
+            else:
+                tables.setdefault(table, []).append((k, leaf))
+        for table in sorted(tables, key=lambda t: (t != "", t)):
+            if lines:
+                lines.append("")
+            if table:
+                lines.append(f"[{table}]")
+            for key, leaf in tables[table]:
+                d = self.params.decls[key]
+                lines.append(f"# {d.doc} [{d.range_text().replace('range ', '')}]".replace("#  [", "# ["))
+                lines.append(f"{leaf} = {_toml_value(values[key])}")
         return "\n".join(lines) + "\n"
 
 
@@ -99,17 +164,7 @@ def make_rig(
     decls = spec.declarations()
     merged: dict[str, ParamValue] = dict(presets or {})
     if config is not None:
-        path = Path(config)
-        try:
-            with path.open("rb") as fh:
-                table = tomllib.load(fh)
-        except FileNotFoundError:
-            raise ParamError(f"config file {path} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ParamError(f"config file {path} is not valid TOML: {exc}") from None
-        if "seed" in table:
-            table["run.seed"] = table.pop("seed")
-        merged.update(flatten(table))
+        merged.update(read_config(config))
     merged.update(values or {})
     if seed is not None:
         merged["run.seed"] = seed

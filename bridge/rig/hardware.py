@@ -40,7 +40,6 @@ from __future__ import annotations
 import enum
 import errno
 import re
-import tomllib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -48,11 +47,12 @@ from typing import Any
 
 import can
 
+from bridge.rig.config import HARDWARE_TABLE, read_toml
 from firmware_sim.base import ParamError
 from protocols.wires import Harness
 
 #: The table of a rig config that holds the hardware mapping.
-_TABLE_KEY = "hardware"
+_TABLE_KEY = HARDWARE_TABLE
 #: Key under which a device's one-for-all-buses interface is kept.
 _ALL = "*"
 
@@ -219,22 +219,10 @@ def parse_hardware(table: Mapping[str, Any], source: str = "") -> Hardware:
 
 def load_hardware(path: Path | str) -> Hardware:
     """The ``[hardware]`` table of the rig config at ``path`` (empty if it has none)."""
-    table = read_config(path).get(_TABLE_KEY, {})
+    table = read_toml(path).get(_TABLE_KEY, {})
     if not isinstance(table, Mapping):
         raise ParamError(f"{path}: 'hardware' must be a table ([hardware]), got {table!r}")
     return parse_hardware(table, str(Path(path).resolve()))
-
-
-def read_config(path: Path | str) -> dict[str, Any]:
-    """The TOML table of a rig config, with a clear error if it cannot be read."""
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ParamError(f"config file {p} does not exist") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ParamError(f"config file {p} is not valid TOML: {exc}") from None
 
 
 def _toml_scalar(v: Any) -> str:
@@ -266,7 +254,7 @@ def split_config(path: Path | str | None, workdir: Path) -> tuple[Path | None, H
     """
     if path is None:
         return None, Hardware()
-    table = read_config(path)
+    table = read_toml(path)
     if _TABLE_KEY not in table:
         return Path(path), Hardware()
     hw_table = table.pop(_TABLE_KEY)

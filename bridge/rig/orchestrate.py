@@ -45,6 +45,7 @@ def run_rig(
     transport: Transport = Transport.VIRTUAL,
     *,
     progress: Callable[[float], None] | None = None,
+    on_node_ready: Callable[[str], None] | None = None,
     on_frame: Callable[[str, Any, bool], None] | None = None,
     workdir: Path | None = None,
     hub_address: tuple[str, int] | None = None,
@@ -53,6 +54,10 @@ def run_rig(
     hardware: Any = None,
 ) -> RunOutput:
     """Run every node of ``rig`` until they finish.
+
+    ``progress(t_s)`` is called as the simulated time advances (every 0.05 s of it);
+    ``on_node_ready(node)`` once per node when it is built and on its buses, before the
+    simulation starts (not in real time, where the nodes start together from one epoch).
 
     ``on_frame(bus_name, msg, True)`` is called once for every frame a node sends: in
     process by the sending node, across processes by a listener on every bus in this
@@ -63,7 +68,7 @@ def run_rig(
     their own interfaces, or ``external`` (not started).
     """
     transport = resolve_transport(transport)
-    rt = {"realtime": realtime, "hardware": hardware}
+    rt = {"realtime": realtime, "hardware": hardware, "on_node_ready": on_node_ready}
     if hardware is not None:
         hardware.check(rig.harness, list(rig.spec.devices))
         if hardware.devices and not realtime:
@@ -71,9 +76,9 @@ def run_rig(
     if realtime and transport in (Transport.VIRTUAL, Transport.DIRECT):
         raise RunError("real time runs every node in its own process: use the hub or socketcan transport")
     if transport is Transport.VIRTUAL:
-        return _run_in_process(rig, progress, on_frame)
+        return _run_in_process(rig, progress, on_frame, on_node_ready=on_node_ready)
     if transport is Transport.DIRECT:
-        return _run_in_process(rig, progress, on_frame, direct=True)
+        return _run_in_process(rig, progress, on_frame, direct=True, on_node_ready=on_node_ready)
     if transport is Transport.SOCKETCAN:
         reason = vcan_reason(vcan_channel)
         if reason is not None:
@@ -96,7 +101,8 @@ def run_rig(
 
 
 def _run_in_process(rig: Rig, progress: Callable[[float], None] | None,
-                    on_frame: Callable[[str, Any, bool], None] | None, direct: bool = False) -> RunOutput:
+                    on_frame: Callable[[str, Any, bool], None] | None, direct: bool = False,
+                    on_node_ready: Callable[[str], None] | None = None) -> RunOutput:
     import can
 
     from bridge.transports.direct import DirectBus
@@ -119,6 +125,8 @@ def _run_in_process(rig: Rig, progress: Callable[[float], None] | None,
                              input_timeout_s=rig.params.f("run.input_timeout_s"),
                              heartbeat_hz=rig.params.f("node.heartbeat_hz"), on_frame=sent_only)
             runtimes.append(rt)
+            if on_node_ready is not None:
+                on_node_ready(node)
         last = [0.0]
 
         def tick(t_ns: int) -> None:
@@ -167,7 +175,7 @@ def node_command(node: str, busmap: BusMap, config: Path, out: Path, progress: b
 def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
                    progress: Callable[[float], None] | None, workdir: Path | None,
                    on_frame: Callable[[str, Any, bool], None] | None = None, *, realtime: Any = False,
-                   hardware: Any = None) -> RunOutput:
+                   hardware: Any = None, on_node_ready: Callable[[str], None] | None = None) -> RunOutput:
     tmp = tempfile.TemporaryDirectory(prefix="hilbridge-run-") if workdir is None else None
     wd = Path(tmp.name) if tmp is not None else Path(workdir)  # type: ignore[arg-type]
     wd.mkdir(parents=True, exist_ok=True)
@@ -194,23 +202,30 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             stderr_files[node] = (wd / f"{node}.stderr").open("w+")
             hw_file = hardware.source if hardware is not None and hardware.role(node) is Role.INTERFACE else None
             procs[node] = subprocess.Popen(
-                node_command(node, busmap, config, wd, progress=node == leader, realtime=realtime,
+                # out of real time every node reports 'ready' (start-up progress); in real time the
+                # leader's progress lines are enough: the nodes start together from the epoch
+                node_command(node, busmap, config, wd, progress=node == leader or not realtime, realtime=realtime,
                              hardware_file=hw_file, experiment=experiment),
                 stdout=subprocess.PIPE, stderr=stderr_files[node], text=True,
                 stdin=subprocess.PIPE if realtime else None,
                 env={**os.environ, "PYTHONUNBUFFERED": "1"},
             )
-        reader: Any
+        readers: list[Any]
         if realtime:
             from bridge.runtime.epoch import EpochGate
 
-            reader = EpochGate(procs, leader, progress)
-            reader.release()
+            gate = EpochGate(procs, leader, progress)
+            gate.release()
+            readers = [gate]
         else:
-            reader = threading.Thread(target=_follow_progress, args=(procs[leader], progress), daemon=True)
-            reader.start()
+            readers = [threading.Thread(target=_follow_node, args=(node, p, progress if node == leader else None,
+                                                                   on_node_ready), daemon=True)
+                       for node, p in procs.items()]
+            for r in readers:
+                r.start()
         failed = _wait_all(procs)
-        reader.join(5)
+        for r in readers:
+            r.join(5)
         if failed:
             node, code = failed
             stderr_files[node].seek(0)
@@ -241,12 +256,16 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             tmp.cleanup()
 
 
-def _follow_progress(proc: subprocess.Popen[str], progress: Callable[[float], None] | None) -> None:
+def _follow_node(node: str, proc: subprocess.Popen[str], progress: Callable[[float], None] | None,
+                 on_ready: Callable[[str], None] | None) -> None:
+    """Read a node's stdout to its end: 'ready' (built and on its buses), 'progress T' lines."""
     assert proc.stdout is not None  # internal: started with stdout=PIPE
     for line in proc.stdout:
         if line.startswith("progress ") and progress is not None:
             with contextlib.suppress(IndexError, ValueError):
                 progress(float(line.split()[1]))
+        elif line.strip() == "ready" and on_ready is not None:
+            on_ready(node)
 
 
 def _wait_all(procs: Mapping[str, subprocess.Popen[str]]) -> tuple[str, int] | None:

@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import difflib
 import hashlib
 import itertools
 import json
@@ -50,15 +51,8 @@ RESERVED_KEYS: Mapping[str, str] = {
     "pmac.stop_after_s": "--duration SECONDS",
 }
 
-#: Summary keys plotted by default (when a sweep has at least one finite value of them).
-DEFAULT_METRICS: tuple[str, ...] = (
-    "max_abs_error_um",
-    "rms_error_um",
-    "max_measured_deflection_um",
-    "max_predicted_deflection_um",
-    "force_peak_to_mean",
-    "multiplication_factor",
-)
+#: Numbers every run's row has besides its experiment's metrics (``--metric`` may name them).
+RUN_METRICS: tuple[str, ...] = ("run_wall_time_s", "run_cpu_time_s", "wall_time_s", "sim_time_s")
 
 INSTALL_HINT = "pip install hilbridge[sweep]"
 
@@ -197,6 +191,25 @@ def make_spec(
     return SweepSpec(experiment, tuple(axes), compensation, typed_fixed, seeds, duration_s, record)
 
 
+def check_metrics(experiment: str, metrics: Sequence[str] | None) -> tuple[str, ...]:
+    """The metrics to plot: ``metrics`` if every one is a number of the experiment's summary (or
+    of every run's row, :data:`RUN_METRICS`), else SweepError naming the nearest; the
+    experiment's default metrics when none are given."""
+    from bridge.experiments.registry import EXPERIMENTS
+
+    exp = EXPERIMENTS[experiment]
+    if not metrics:
+        return exp.default_metrics
+    known = [*(m.key for m in exp.metrics), *RUN_METRICS]
+    for metric in metrics:
+        if metric not in known:
+            near = difflib.get_close_matches(metric, known, n=3, cutoff=0.5)
+            hint = f"; did you mean {' or '.join(near)}?" if near else ""
+            raise SweepError(f"--metric {metric!r} is not a number of a {experiment} summary{hint} "
+                             f"(known: {', '.join(known)})")
+    return tuple(metrics)
+
+
 def _validate(probe: Params, key: str, value: ParamValue, option: str) -> ParamValue:
     try:
         probe.set(key, value)
@@ -254,8 +267,8 @@ def execute_run(run: RunSpec) -> dict[str, Any]:
         if record is not None:
             record.parent.mkdir(parents=True, exist_ok=True)
         summary = run_experiment(run.experiment, compensation=run.compensation, transport=Transport.VIRTUAL,
-                                 duration_s=run.duration_s, values=dict(run.params), seed=run.seed,
-                                 show_progress=False, report_dir=None, record=record)
+                                 duration_s=run.duration_s, settings=dict(run.params), seed=run.seed,
+                                 show_progress=False, report_dir=None, record=record).summary
     except Exception as exc:
         error = f"{type(exc).__name__}: {exc}"
         tb = traceback.format_exc()
@@ -522,6 +535,7 @@ def run_sweep(
         raise SweepError("--workers sizes the local pool; with --scheduler the Dask cluster's workers run the sweep")
     if workers is not None and workers < 1:
         raise SweepError(f"--workers must be >= 1, got {workers}")
+    metrics = check_metrics(spec.experiment, metrics)
     runs = plan_sweep(spec, out_dir)
     runs_dir = out_dir / "runs"
     done: dict[str, Row] = {}
@@ -717,7 +731,8 @@ def write_plots(
     :data:`MAX_SEED_PANELS` seeds each seed gets its own panel (own y range); with more they
     are averaged too. Only ``ok`` rows count; a metric with no finite value is skipped.
     Numeric keys use a numeric x axis (logarithmic when the values span a factor of 4 or
-    more), others are categories in grid order. Returns the files written.
+    more), others are categories in grid order. ``metrics``: the summary keys to plot
+    (:func:`run_sweep` passes :func:`check_metrics`'s). Returns the files written.
     """
     ok = [r for r in rows if r.get("status") == "ok"]
     if not ok or not axes:
@@ -728,7 +743,7 @@ def write_plots(
     import matplotlib.pyplot as plt
 
     units = units or {}
-    wanted = list(metrics) if metrics else list(DEFAULT_METRICS)
+    wanted = list(metrics or ())
     present = [m for m in wanted if any(_finite(r.get(m)) for r in ok)]
     seeds = _ordered(r.get("seed") for r in ok)
     panels: list[Any] = seeds if 1 < len(seeds) <= MAX_SEED_PANELS else [None]
