@@ -1,7 +1,8 @@
 """Which software produced a result: the package version and, in a git checkout, the commit.
 
 A summary, a report and a recording name them so a result can be traced to the code that
-made it. Imports nothing of hilbridge (every layer may use it).
+made it. Imports nothing of hilbridge (every layer may use it; ``bridge.__version__`` is this
+module's).
 """
 
 from __future__ import annotations
@@ -10,7 +11,8 @@ import functools
 import subprocess
 from pathlib import Path
 
-from bridge import __version__
+#: The package's version (``bridge.__version__``, ``hilbridge --version``).
+__version__ = "0.1.0"
 
 #: The checkout this package was imported from (a git work tree when installed with ``pip -e``).
 _SOURCE_DIR = Path(__file__).resolve().parent

@@ -98,8 +98,11 @@ class Param:
             return "true or false"
         if isinstance(self.default, str):
             return "text"
-        lo = "-inf" if self.minimum is None else f"{self.minimum:g}"
-        hi = "inf" if self.maximum is None else f"{self.maximum:g}"
+        def bound(v: float) -> str:
+            return str(int(v)) if isinstance(self.default, int) and float(v).is_integer() else f"{v:g}"
+
+        lo = "-inf" if self.minimum is None else bound(self.minimum)
+        hi = "inf" if self.maximum is None else bound(self.maximum)
         return f"range {lo} .. {hi} {self.unit}".rstrip()
 
 

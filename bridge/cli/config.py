@@ -8,7 +8,14 @@ from pathlib import Path
 
 from bridge.cli.common import add_param_args, fail
 from bridge.experiments.contract import Options
-from bridge.experiments.registry import EXPERIMENTS, Compensation, RigSettings, Tuning, build_rig
+from bridge.experiments.registry import (
+    EXPERIMENTS,
+    Compensation,
+    RigSettings,
+    Tuning,
+    build_rig,
+    changed_keys,
+)
 from bridge.rig.config import parse_sets
 from firmware_sim.base import ParamError
 
@@ -39,9 +46,9 @@ def cmd_config(args: argparse.Namespace) -> int:
         return fail(str(exc))
     text = rig.config_toml([_command(args),
                             f"The rig of `hilbridge run {args.experiment}`"
-                            + (" (values that differ from the defaults only)." if args.changed else ", every parameter."),
+                            + (": the values that differ from its defaults." if args.changed else ", every parameter."),
                             f"Run it with: hilbridge run {args.experiment} --config FILE"],
-                           changed_only=args.changed)
+                           keys=changed_keys(rig) if args.changed else None)
     if args.output is None:
         sys.stdout.write(text)
     else:

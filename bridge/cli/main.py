@@ -36,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hilbridge",
         description="Hardware-in-the-loop CAN bridge: the Hood (2003) PMAC + dSPACE milling rig, emulated.",
     )
-    from bridge import __version__
+    from bridge.provenance import __version__
 
     parser.add_argument("--version", action="version", version=f"hilbridge {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

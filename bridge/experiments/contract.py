@@ -177,8 +177,9 @@ class Experiment(ABC):
     # -- settings ----------------------------------------------------------------------------
     @abstractmethod
     def presets(self, options: Options, sets: Mapping[str, ParamValue]) -> Presets:
-        """The experiment's values for these options (``sets``: the user's explicit values,
-        which the presets leave alone). Raises ParamError for an option value it refuses."""
+        """The experiment's values for these options (``sets``: the values the user gave, in a
+        config file or with ``--set``, which the presets leave alone). Raises ParamError for an
+        option value it refuses."""
 
     @abstractmethod
     def duration_s(self, params: Params) -> float:

@@ -13,6 +13,7 @@ from __future__ import annotations
 import difflib
 import enum
 import os
+import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,8 +26,8 @@ from bridge.recording.reader import load_recording as read_recording
 from bridge.rig.config import Rig, make_rig, read_config
 from firmware_sim.base import ParamError, ParamValue
 
-__all__ = ["EXPERIMENTS", "Compensation", "Experiment", "RigSettings", "Tuning", "build_rig", "experiment",
-           "experiment_rig", "load_recording"]
+__all__ = ["EXPERIMENTS", "Compensation", "Experiment", "RigSettings", "Tuning", "build_rig", "changed_keys",
+           "experiment", "experiment_rig", "load_recording"]
 
 EXPERIMENTS: dict[str, Experiment] = {
     e.name: e for e in (*thesis_grooves.EXPERIMENTS, *large_groove.EXPERIMENTS, *feed_drive.EXPERIMENTS)
@@ -92,7 +93,9 @@ def build_rig(settings: RigSettings) -> tuple[Rig, dict[str, Any]]:
     for flag, value, key in conflicts:
         if key in settings.sets and not _same(probe, key, settings.sets[key], value):
             raise ParamError(f"{flag} {value} and --set {key}={settings.sets[key]} disagree: give one of them")
-    preset = exp.presets(settings.options, settings.sets)
+    from_config = read_config(settings.config) if settings.config is not None else {}
+    # the presets leave alone what the user set anywhere (e.g. a large groove's tool in the config)
+    preset = exp.presets(settings.options, {**from_config, **settings.sets})
     explicit: dict[str, ParamValue] = {**preset.explicit, **settings.sets}
     if settings.duration_s is not None:
         if not settings.duration_s > 0:
@@ -103,7 +106,7 @@ def build_rig(settings: RigSettings) -> tuple[Rig, dict[str, Any]]:
     p = rig.params
     config = None
     if settings.config is not None:
-        config = {"file": str(settings.config), "values": {k: p[k] for k in read_config(settings.config) if k in p}}
+        config = {"file": str(settings.config), "values": {k: p[k] for k in from_config if k in p}}
     record: dict[str, Any] = {
         "options": dict(given),
         "option_values": {k: p[k] for k in preset.explicit if k not in settings.sets},
@@ -116,6 +119,24 @@ def build_rig(settings: RigSettings) -> tuple[Rig, dict[str, Any]]:
         "duration_s": settings.duration_s,
     }
     return rig, record
+
+
+def changed_keys(rig: Rig) -> list[str]:
+    """The fewest parameters a config file needs to rebuild ``rig`` with its experiment
+    (:meth:`bridge.rig.config.Rig.config_toml` of them reads back to the same rig): those that
+    differ from their defaults, plus those the experiment's presets would otherwise set differently."""
+    values = rig.params.as_dict()
+    keys = {k for k, v in values.items() if v != rig.params.decls[k].default}
+    with tempfile.TemporaryDirectory(prefix="hilbridge-config-") as tmp:
+        path = Path(tmp) / "rig.toml"
+        for _ in values:  # each round pins at least one more key: at most one per parameter
+            path.write_text(rig.config_toml(keys=keys))
+            back = build_rig(RigSettings(rig.experiment, config=path))[0].params.as_dict()
+            differ = {k for k, v in values.items() if back[k] != v} - keys
+            if not differ:
+                break
+            keys |= differ
+    return sorted(keys)
 
 
 def _same(probe: Rig, key: str, a: ParamValue, b: ParamValue) -> bool:

@@ -106,6 +106,7 @@ def run_experiment(
     stop_signals: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
     record_path = Path(record) if record is not None else None
     if record_path is not None:
+        record_path.parent.mkdir(parents=True, exist_ok=True)
         recorder = RunRecorder(record_path, rig, experiment=exp.name)
         stop_signals = terminate_as_interrupt()  # SIGTERM unwinds like Ctrl-C: the file gets closed
     with stop_signals:

@@ -63,7 +63,7 @@ from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, Metad
 from mcap.stream_reader import CRCValidationError, StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
-from bridge import __version__
+from bridge.provenance import __version__
 from protocols.decode import DecodedFrame, FrameKind
 from protocols.errors import HilbridgeError
 from protocols.wires import Harness

@@ -75,7 +75,7 @@ import zstandard
 from mcap._chunk_builder import ChunkBuilder
 from mcap.records import Message, MessageIndex
 
-from bridge import __version__
+from bridge.provenance import __version__
 from bridge.recording.format import (
     LOGS_PREFIX,
     LOGS_SUFFIX,

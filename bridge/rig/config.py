@@ -105,19 +105,18 @@ class Rig:
         return "\n".join(lines) + "\n"
 
 
-    def config_toml(self, header: Sequence[str] = (), *, changed_only: bool = False) -> str:
+    def config_toml(self, header: Sequence[str] = (), *, keys: Iterable[str] | None = None) -> str:
         """The rig as a commented config file (``--config`` reads it back to this rig).
 
         Nested tables (``[pmac]``, ``[bus.sensor]``), each key after a comment with its unit,
         range and meaning. Device seeds that follow ``run.seed`` are left out (they follow it
-        again when read back, also under another ``--seed``). ``changed_only``: only the values
-        that differ from the parameters' defaults. ``header``: comment lines to begin with.
+        again when read back, also under another ``--seed``). ``keys``: only these parameters
+        (default: every one). ``header``: comment lines to begin with.
         """
         values = self.params.as_dict()
         seed = values.get("run.seed")
-        keys = [k for k in sorted(values) if not (k.endswith(".seed") and k != "run.seed" and values[k] == seed)]
-        if changed_only:
-            keys = [k for k in keys if values[k] != self.params.decls[k].default]
+        wanted = set(values if keys is None else keys)
+        keys = [k for k in sorted(wanted) if not (k.endswith(".seed") and k != "run.seed" and values[k] == seed)]
         lines = [f"# {h}" if h else "#" for h in header]
         # a key that is also a table's name (daq.capture and daq.capture.*) cannot sit in that
         # table: it goes first, as one quoted key (flattened back to the same dotted key)
