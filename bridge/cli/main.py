@@ -17,6 +17,7 @@ COMMAND_MODULES: tuple[str, ...] = (
     "bridge.cli.node",
     "bridge.cli.run",
     "bridge.cli.params",
+    "bridge.cli.config",
     "bridge.cli.hub",
     "bridge.cli.slcan_adapter",
     "bridge.cli.dbc",
@@ -35,7 +36,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hilbridge",
         description="Hardware-in-the-loop CAN bridge: the Hood (2003) PMAC + dSPACE milling rig, emulated.",
     )
-    from bridge import __version__
+    from bridge.provenance import __version__
 
     parser.add_argument("--version", action="version", version=f"hilbridge {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
