@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from firmware_sim.base import Device, DeviceState, Inputs, Outputs
+from firmware_sim.base import Device, DeviceState, Inputs, Outputs, pin_in, pin_out
 from protocols.wires import BusSpec, EventFrame, EventKind, Harness, StreamWire, WireKind
 
 RAMP_ID = 0x100
@@ -36,6 +36,7 @@ def pair_harness(ack_latency_s: float = 10e-3) -> Harness:
 
 class Source(Device):
     name = "src"
+    PINS = (pin_out("ramp", WireKind.ANALOG, 1), pin_in("ack", WireKind.ANALOG, 1))
     end = 200
 
     def reset(self) -> None:
@@ -52,6 +53,7 @@ class Source(Device):
 
 class Sink(Device):
     name = "sink"
+    PINS = (pin_in("ramp", WireKind.ANALOG, 1), pin_out("ack", WireKind.ANALOG, 1))
 
     def reset(self) -> None:
         self.k = 0

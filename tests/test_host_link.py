@@ -29,6 +29,8 @@ from bridge.runtime.host_link import HostLink, Pacer
 from bridge.runtime.node import NodeRuntime
 from bridge.transports.virtual import open_virtual_buses, shutdown_all
 from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Params
+from firmware_sim.daq import Daq
+from firmware_sim.machine import Machine
 from firmware_sim.pmac import Pmac
 from protocols.wires import Harness, thesis_harness
 
@@ -45,6 +47,7 @@ class SlideStandIn(Device):
     """Three velocity-mode slides (dx/dt = G·u), integrated at the encoder rate; force 0."""
 
     name = "machine"
+    PINS = Machine.PINS
 
     def reset(self) -> None:
         self.x = np.zeros(3)
@@ -73,6 +76,7 @@ class DaqStandIn(Device):
     """Analog out 0 V at the DAQ's rate (no prediction)."""
 
     name = "daq"
+    PINS = Daq.PINS
 
     def reset(self) -> None:
         self.k = 0

@@ -16,7 +16,7 @@ import pytest
 
 from bridge.runtime.node import InputTimeout, NodeError, NodeRuntime
 from bridge.runtime.schedulers import run_cooperative
-from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Params
+from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Params, pin_in, pin_out
 from protocols.frames import Command, Control, Mode
 from protocols.wires import BusSpec, EventFrame, EventKind, Harness, StreamWire, WireKind
 
@@ -41,6 +41,7 @@ def make_harness(aligned: bool = True) -> Harness:
 
 class Plant(Device):
     name = "plant"
+    PINS = (pin_in("cmd", WireKind.ANALOG, 1), pin_out("pos", WireKind.ANALOG, 1))
 
     def reset(self) -> None:
         self.x = 0.0
@@ -75,6 +76,7 @@ class Plant(Device):
 
 class Controller(Device):
     name = "ctl"
+    PINS = (pin_out("cmd", WireKind.ANALOG, 1), pin_in("pos", WireKind.ANALOG, 1))
 
     def __init__(self, params: Params, harness: Harness, *, gain: float = 20.0, end_s: float = 0.5) -> None:
         self.gain = gain
