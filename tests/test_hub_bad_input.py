@@ -256,7 +256,7 @@ def test_half_line_then_disconnect(bench: Bench) -> None:
 def test_client_that_stops_reading_is_disconnected_and_the_others_keep_going(
     caplog: pytest.LogCaptureFixture,
 ) -> None:
-    for bench in make_bench(queue_frames=2000):
+    for bench in make_bench(queue_bytes=65536):
         slow = RawClient(bench.port, rcvbuf_bytes=4096)
         slow.open_raw()
         slow.send(b"< hilbridge 1 >")  # no handshake hold; it now never reads again
@@ -282,7 +282,7 @@ def test_client_that_stops_reading_is_disconnected_and_the_others_keep_going(
                     drain(r, into)
         (d,) = [d for d in bench.hub.disconnects if d.peer == address]
         assert d.channel == CHANNEL
-        assert "it stopped reading" in d.reason and "more than --queue-frames 2000" in d.reason
+        assert "it stopped reading" in d.reason and "more than --queue-bytes 65536" in d.reason
         assert any(
             address in r.getMessage() and repr(CHANNEL) in r.getMessage() for r in caplog.records
         )

@@ -13,6 +13,7 @@ import contextlib
 import itertools
 import json
 import os
+import secrets
 import subprocess
 import sys
 import tempfile
@@ -86,11 +87,14 @@ def run_rig(
                               **rt)
     from bridge.transports.hub import HubServer
 
-    hub = HubServer(host="127.0.0.1", port=0)
+    # the run's own hub: loopback, and a fresh token so that no other local user's process can
+    # join it (the nodes get the token in their environment, not on their command line)
+    token = secrets.token_urlsafe(32)
+    hub = HubServer(host="127.0.0.1", port=0, token=token)
     port = hub.start()
     try:
-        return _run_processes(rig, hub_map(rig.harness, "127.0.0.1", port), transport, progress, workdir,
-                              on_frame, **rt)
+        return _run_processes(rig, hub_map(rig.harness, "127.0.0.1", port, token), transport, progress,
+                              workdir, on_frame, **rt)
     finally:
         hub.stop()
 
@@ -198,7 +202,7 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
                              hardware_file=hw_file, experiment=experiment),
                 stdout=subprocess.PIPE, stderr=stderr_files[node], text=True,
                 stdin=subprocess.PIPE if realtime else None,
-                env={**os.environ, "PYTHONUNBUFFERED": "1"},
+                env={**os.environ, "PYTHONUNBUFFERED": "1", **busmap.node_env()},
             )
         reader: Any
         if realtime:

@@ -15,6 +15,7 @@ from typing import Any
 
 import can
 
+from protocols.socketcand import TOKEN_ENV
 from protocols.wires import Harness
 
 
@@ -45,11 +46,28 @@ def vcan_reason(channel: str = "vcan0") -> str | None:
 
 @dataclass(frozen=True)
 class BusMap:
-    """python-can settings shared by all buses, and the channel of each harness bus."""
+    """python-can settings shared by all buses, and the channel of each harness bus.
+
+    ``token`` is a hub's shared secret: passed to the buses this process opens and to node
+    processes in their environment (:meth:`node_env`), never in :meth:`cli_args`, which
+    every local user can read in ``ps``.
+    """
 
     interface: str
     channels: Mapping[str, str]
     kwargs: Mapping[str, Any] = field(default_factory=dict)
+    token: str | None = field(default=None, repr=False)
+
+    def bus_kwargs(self) -> dict[str, Any]:
+        """Keyword arguments for ``can.Bus`` besides interface, channel and fd."""
+        kwargs = dict(self.kwargs)
+        if self.token is not None:
+            kwargs["token"] = self.token
+        return kwargs
+
+    def node_env(self) -> dict[str, str]:
+        """Environment variables a node process needs for these buses (the token)."""
+        return {} if self.token is None else {TOKEN_ENV: self.token}
 
     def open(self, harness: Harness, names: list[str] | None = None) -> dict[str, can.BusABC]:
         """Open one python-can bus per distinct channel; return logical name -> bus."""
@@ -62,7 +80,7 @@ class BusMap:
                 raise ValueError(f"no channel given for harness bus {name!r} (use --bus {name}=CHANNEL)")
             if ch not in by_channel:
                 fd = any(harness.bus(n).fd for n in wanted if self.channels.get(n) == ch)
-                by_channel[ch] = can.Bus(interface=self.interface, channel=ch, fd=fd, **dict(self.kwargs))
+                by_channel[ch] = can.Bus(interface=self.interface, channel=ch, fd=fd, **self.bus_kwargs())
             out[name] = by_channel[ch]
         return out
 
@@ -78,9 +96,10 @@ class BusMap:
         return args
 
 
-def hub_map(harness: Harness, host: str, port: int) -> BusMap:
-    """One hub channel per harness bus, named after it."""
-    return BusMap("hilbridge", {b.name: b.name for b in harness.buses}, {"host": host, "port": port})
+def hub_map(harness: Harness, host: str, port: int, token: str | None = None) -> BusMap:
+    """One hub channel per harness bus, named after it; ``token`` if the hub requires one."""
+    return BusMap("hilbridge", {b.name: b.name for b in harness.buses}, {"host": host, "port": port},
+                  token=token)
 
 
 def socketcan_map(harness: Harness, channel: str = "vcan0") -> BusMap:

@@ -1,10 +1,11 @@
-"""The kernel-free CAN hub: a loopback TCP bus server with vcan semantics.
+"""The kernel-free CAN hub: a TCP bus server with vcan semantics, loopback by default.
 
 Clients speak socketcand's raw-mode protocol (``< hi >``, ``< open CH >``, ``< rawmode >``,
 ``< send … >``, ``< frame … >``), so python-can's stock ``socketcand`` interface connects
-unmodified; CAN FD, remote and error frames, and per-client echo go through the documented
-extension that :class:`bridge.transports.hub_client.HubBus` (interface name ``hilbridge``) uses.
-docs/transports.md specifies the protocol precisely.
+unmodified; CAN FD, remote and error frames, per-client echo and the shared token go through
+the documented extension that :class:`bridge.transports.hub_client.HubBus` (interface name
+``hilbridge``) uses. The line codec is :mod:`protocols.socketcand`; docs/transports.md
+specifies the protocol and the threat model.
 
 Semantics (those of a Linux vcan device):
 
@@ -12,22 +13,34 @@ Semantics (those of a Linux vcan device):
 * every frame a client sends goes to every *other* client of the same channel that is in
   raw mode, in the order the hub received them (one global order per channel);
 * the sender gets its own frame back only if it asked for it (``< recvown 1 >``, like
-  ``receive_own_messages``) or the hub runs with ``echo=True``;
-* a client that stops reading is disconnected, with the reason logged, once more than
-  ``queue_frames`` frames wait for it in the hub; the others keep going and the hub's
-  memory stays bounded;
-* a malformed command gets an ``< error … >`` reply that says what was wrong; after
-  ``max_bad_lines`` of them, or on a handshake error, the client is disconnected. Nothing a
-  client sends can stop the hub or disturb the other clients.
+  ``receive_own_messages``) or the hub runs with ``echo=True``.
+
+Bounds (nothing a client sends can stop the hub, grow it without limit or disturb the others):
+
+* every byte waiting for a client — frames and replies, in the hub's queue and in the
+  socket transport's buffer — counts against ``queue_bytes``; a client over it is
+  disconnected, and that is logged once;
+* a command longer than :data:`~protocols.socketcand.MAX_LINE_BYTES` gets ``< error … >``
+  however it arrived; every malformed command gets ``< error … >`` and the rest of the read
+  is still handled; after ``max_bad_lines`` of them the client is disconnected;
+* at most ``max_clients`` connections: when full, the oldest connection that has not opened
+  a channel makes room, else the new one is refused; a connection that opens no channel
+  within ``idle_timeout_s`` is closed;
+* log lines a client can cause (bad commands, drops, refusals, accept errors) are rate
+  limited, the ones held back counted in the next;
+* ``allow`` (networks) and ``token`` (a shared secret presented with ``< hilbridge-auth … >``)
+  keep out hosts and users who have no business on the bus.
 
 Interface
 ---------
 parameters
-    ``host`` (default 127.0.0.1: loopback only), ``port`` (0: any free port), ``echo``,
-    ``queue_frames``, ``handshake_grace_s``, ``max_bad_lines``.
+    ``host`` (default 127.0.0.1), ``port`` (0: any free port), ``echo``, ``queue_bytes``,
+    ``handshake_grace_s``, ``max_bad_lines``, ``max_clients``, ``idle_timeout_s``, ``allow``,
+    ``token``.
 outputs
-    :meth:`HubServer.start` returns the bound port; :attr:`HubServer.disconnects` lists
-    ``(peer, channel, reason)`` of every client the hub dropped.
+    :meth:`HubServer.start` returns the bound port; :attr:`HubServer.addresses` every
+    listening address; :attr:`HubServer.disconnects` the last clients the hub dropped or
+    refused, ``(peer, channel, reason)``.
 
 Implementation: one asyncio event loop (in a background thread with :meth:`HubServer.start`,
 or the caller's thread with :meth:`HubServer.run_forever`); frames are re-encoded once per
@@ -37,34 +50,51 @@ batch received from a sender and the batch is written to each receiver in one ca
 from __future__ import annotations
 
 import asyncio
-import binascii
+import collections
 import contextlib
 import enum
+import hmac
 import ipaddress
 import logging
 import signal
+import socket
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
+from typing import Any
 
 from protocols.socketcand import (
+    AUTH_VERB,
     CHANNEL_RE,
     DEFAULT_PORT,
-    EXT_ID_MAX,
-    FD_FLAG_FDF,
-    FD_FLAGS_ALLOWED,
+    ECHO,
+    EXTENSION_VERSION,
+    FRAME_COMMANDS,
+    HI,
     MAX_LINE_BYTES,
+    OK,
+    TOKEN_ENV,
+    TOKEN_RE,
     BadCommand,
-    parse_data,
+    command_tokens,
+    error_reply,
+    line_id,
+    own_lines,
     parse_id,
     sanitize,
+    split_messages,
+    timestamp,
 )
-from protocols.wires import FD_LENGTHS
+
+try:
+    import resource
+except ImportError:  # not POSIX: no file-descriptor limit to read
+    resource = None  # type: ignore[assignment]
 
 log = logging.getLogger(__name__)
-#: Frames the hub holds for one client that does not read before it drops the client.
-DEFAULT_QUEUE_FRAMES = 65536
+#: Bytes queued for one client (frames and replies) before the hub drops it.
+DEFAULT_QUEUE_BYTES = 4 << 20
 #: Bytes asked for per socket read (kept below glibc's 128 KiB mmap threshold).
 _READ_BYTES = 1 << 16
 #: Malformed commands tolerated per connection before the hub disconnects it.
@@ -72,8 +102,18 @@ DEFAULT_MAX_BAD_LINES = 16
 #: Delay before frames flow to a stock socketcand client after ``< rawmode >`` is
 #: acknowledged (see :class:`HubServer`).
 DEFAULT_HANDSHAKE_GRACE_S = 0.1
-#: Transport buffer above which the hub stops writing to a client and queues frames itself.
+#: Connections at most (lowered to fit the process's file-descriptor limit).
+DEFAULT_MAX_CLIENTS = 512
+#: File descriptors kept free for everything else when the limit is derived from ``ulimit -n``.
+_RESERVED_FDS = 32
+#: Seconds a connection may stay without opening a channel.
+DEFAULT_IDLE_TIMEOUT_S = 30.0
+#: Transport buffer above which the hub stops writing to a client and queues bytes itself.
 _WRITE_HIGH_WATER_BYTES = 256 * 1024
+#: Seconds a closing connection has to take its last replies before it is cut.
+_CLOSE_GRACE_S = 5.0
+#: Disconnects remembered for :attr:`HubServer.disconnects` (the count is kept in full).
+_DISCONNECTS_KEPT = 1024
 _UNSUPPORTED = frozenset(
     (
         b"add",
@@ -90,6 +130,10 @@ _UNSUPPORTED = frozenset(
         b"statistics",
     )
 )
+_NEEDS_CHANNEL = frozenset(
+    (*FRAME_COMMANDS, b"rawmode", b"bcmmode", b"recvown")
+)
+Network = ipaddress.IPv4Network | ipaddress.IPv6Network
 
 
 class ClientMode(enum.Enum):
@@ -102,11 +146,55 @@ class ClientMode(enum.Enum):
 
 @dataclass(frozen=True)
 class Disconnect:
-    """A client the hub dropped, and why."""
+    """A client the hub dropped or refused, and why."""
 
     peer: str
     channel: str | None
     reason: str
+
+
+class LogThrottle:
+    """Rate limit for one kind of log line: a burst of ``burst``, then one per ``interval_s``.
+
+    A token bucket; lines held back are counted and the count goes into the next line that is
+    let through, so a flood shows up as one line a second with how many it stands for.
+    """
+
+    def __init__(self, burst: int = 10, interval_s: float = 1.0,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.burst = burst
+        self.interval_s = interval_s
+        self._clock = clock
+        self._tokens = float(burst)
+        self._last = clock()
+        self.held = 0
+
+    def log(self, level: int, msg: str, *args: object, exc_info: BaseException | None = None) -> None:
+        now = self._clock()
+        self._tokens = min(self.burst, self._tokens + (now - self._last) / self.interval_s)
+        self._last = now
+        if self._tokens < 1.0:
+            self.held += 1
+            return
+        self._tokens -= 1.0
+        if self.held:
+            msg += " (and %d more like this since the last one)"
+            args = (*args, self.held)
+            self.held = 0
+        log.log(level, msg, *args, exc_info=exc_info)
+
+
+def _peer_ip(peer: object) -> ipaddress.IPv4Address | ipaddress.IPv6Address | None:
+    """The IP address of a socket peer (IPv4-mapped IPv6 as IPv4), None if it has none."""
+    if not isinstance(peer, tuple) or not peer:
+        return None
+    try:
+        ip = ipaddress.ip_address(str(peer[0]).split("%", 1)[0])
+    except ValueError:
+        return None
+    if isinstance(ip, ipaddress.IPv6Address) and ip.ipv4_mapped is not None:
+        return ip.ipv4_mapped
+    return ip
 
 
 class _Hub:
@@ -116,21 +204,37 @@ class _Hub:
         self,
         *,
         echo: bool,
-        queue_frames: int,
+        queue_bytes: int,
         handshake_grace_s: float,
         max_bad_lines: int,
+        max_clients: int,
+        idle_timeout_s: float,
+        allow: tuple[Network, ...],
+        token: bytes | None,
         on_event: Callable[[], None],
     ) -> None:
         self.echo = echo
-        self.queue_frames = queue_frames
+        self.queue_bytes = queue_bytes
         self.handshake_grace_s = handshake_grace_s
         self.max_bad_lines = max_bad_lines
+        self.max_clients = max_clients
+        self.idle_timeout_s = idle_timeout_s
+        self.allow = allow
+        self.token = token
         self.channels: dict[str, list[_Client]] = {}
-        self.clients: set[_Client] = set()
-        self.disconnects: list[Disconnect] = []
+        self.clients: dict[_Client, None] = {}  # admitted connections, oldest first
+        self.idle: dict[_Client, None] = {}  # admitted, no channel opened yet, oldest first
+        self.disconnects: collections.deque[Disconnect] = collections.deque(maxlen=_DISCONNECTS_KEPT)
+        self.disconnect_count = 0
         self.frames_in = 0
         self._id_cache: dict[bytes, bytes] = {}
         self._on_event = on_event
+        # one throttle per kind of line a client can cause
+        self.log_bad = LogThrottle()
+        self.log_drop = LogThrottle()
+        self.log_refuse = LogThrottle()
+        self.log_close = LogThrottle()
+        self.log_loop = LogThrottle(burst=1)
 
     def norm_id(self, tok: bytes) -> bytes:
         cache = self._id_cache
@@ -142,9 +246,33 @@ class _Hub:
             cache[tok] = ident
         return ident
 
+    def allowed(self, peer: object) -> bool:
+        """Loopback always; any other peer only inside an ``allow`` network (if any are given)."""
+        if not self.allow:
+            return True
+        ip = _peer_ip(peer)
+        if ip is None:
+            return False
+        return ip.is_loopback or any(ip in net for net in self.allow)
+
     def record_disconnect(self, peer: str, channel: str | None, reason: str) -> None:
         self.disconnects.append(Disconnect(peer, channel, reason))
+        self.disconnect_count += 1
         self._on_event()
+
+    def on_loop_error(self, loop: asyncio.AbstractEventLoop, context: dict[str, Any]) -> None:
+        """Event-loop errors (accept failures when out of file descriptors), one line a second."""
+        exc = context.get("exception")
+        message = str(context.get("message", "event loop error"))
+        if "accept" in message:
+            self.log_loop.log(
+                logging.WARNING,
+                "hub: cannot accept a connection: %s (raise `ulimit -n` or lower --max-clients)",
+                exc if exc is not None else message,
+            )
+        else:
+            self.log_loop.log(logging.ERROR, "hub: %s", message,
+                              exc_info=exc if isinstance(exc, BaseException) else None)
 
 
 class _Client(asyncio.Protocol):
@@ -159,6 +287,7 @@ class _Client(asyncio.Protocol):
         self.members: list[_Client] = []  # raw-mode clients of our channel (shared list)
         self.recvown = hub.echo
         self.extended = False  # the client declared "< hilbridge 1 >"
+        self.authed = hub.token is None
         self.ignore: frozenset[bytes] = frozenset()  # IDs not delivered to it (< ignore … >)
         self.rest = b""
         self.discarding = False
@@ -166,37 +295,55 @@ class _Client(asyncio.Protocol):
         self.paused = False
         self.holding = False
         self.backlog: list[bytes] = []
-        self.backlog_frames = 0
+        self.backlog_bytes = 0
         self.closing = False
         self.close_reason: str | None = None
+        self._idle_timer: asyncio.TimerHandle | None = None
 
     # -- asyncio callbacks -------------------------------------------------------------
     def connection_made(self, transport: asyncio.BaseTransport) -> None:
         assert isinstance(transport, asyncio.Transport)
         self.transport = transport
+        hub = self.hub
         peer = transport.get_extra_info("peername")
         self.peer = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
-        transport.set_write_buffer_limits(high=_WRITE_HIGH_WATER_BYTES)
+        if not hub.allowed(peer):
+            self._refuse(f"its address is not in --allow ({', '.join(map(str, hub.allow))})")
+            return
+        if len(hub.clients) >= hub.max_clients:
+            if not hub.idle:
+                self._refuse(f"the hub is full (--max-clients {hub.max_clients})")
+                return
+            oldest = next(iter(hub.idle))
+            oldest._drop_idle(
+                f"made room for a new connection: the hub is full (--max-clients "
+                f"{hub.max_clients}) and this one had opened no channel"
+            )
+        transport.set_write_buffer_limits(high=min(_WRITE_HIGH_WATER_BYTES, hub.queue_bytes))
         # asyncio reads 256 KiB per recv by default; above glibc's mmap threshold that buffer is
         # mapped and unmapped on every read (~15 µs instead of ~2 µs per frame batch here)
         if hasattr(transport, "max_size"):
             transport.max_size = _READ_BYTES
-        self.hub.clients.add(self)
-        transport.write(b"< hi >")
+        hub.clients[self] = None
+        hub.idle[self] = None
+        self._idle_timer = asyncio.get_running_loop().call_later(hub.idle_timeout_s, self._idle_expired)
+        transport.write(HI)
         log.debug("hub: %s connected", self.peer)
 
     def connection_lost(self, exc: Exception | None) -> None:
         self._leave_channel()
-        self.hub.clients.discard(self)
+        self._not_idle()
+        self.hub.clients.pop(self, None)
         if self.close_reason is None:
             reason = "closed the connection"
             if exc is not None:
                 reason = f"connection lost: {exc}"
             if self.rest.strip():
                 reason += f" with {len(self.rest)} bytes of an unfinished command discarded"
-            log.info("hub: %s (channel %r) %s", self.peer, self.channel, reason)
+            self.hub.log_close.log(logging.INFO, "hub: %s (channel %r) %s", self.peer, self.channel, reason)
             self.close_reason = reason
         self.backlog.clear()
+        self.backlog_bytes = 0
         self.hub._on_event()
 
     def pause_writing(self) -> None:
@@ -206,29 +353,76 @@ class _Client(asyncio.Protocol):
         self.paused = False
         self._flush_backlog()
 
+    # -- admission -----------------------------------------------------------------------
+    def _refuse(self, reason: str) -> None:
+        """Turn a new connection away with one error reply (not admitted, not greeted)."""
+        assert self.transport is not None
+        self.closing = True
+        self.close_reason = f"refused: {reason}"
+        self.hub.log_refuse.log(logging.WARNING, "hub: refused %s: %s", self.peer, reason)
+        self.hub.record_disconnect(self.peer, None, self.close_reason)
+        self.transport.write(error_reply(timestamp(time.time_ns() // 1000), reason.encode() + b"; closing"))
+        self._close_transport()
+
+    def _not_idle(self) -> None:
+        self.hub.idle.pop(self, None)
+        if self._idle_timer is not None:
+            self._idle_timer.cancel()
+            self._idle_timer = None
+
+    def _idle_expired(self) -> None:
+        self._idle_timer = None
+        if self.mode is ClientMode.NO_BUS and not self.closing:
+            self._drop_idle(f"opened no channel within {self.hub.idle_timeout_s:g} s (--idle-timeout)")
+
+    def _drop_idle(self, reason: str) -> None:
+        self._reply(error_reply(timestamp(time.time_ns() // 1000), reason.encode() + b"; closing"))
+        self._close_after_reply(reason, self.hub.log_refuse)
+
     # -- output ------------------------------------------------------------------------
-    def push(self, data: bytes, n_frames: int) -> None:
-        """Queue ``data`` (``n_frames`` frame lines) for this client."""
+    def push(self, data: bytes) -> None:
+        """Queue frame lines for this client (held during the handshake grace)."""
         if self.closing:
             return
         if self.paused or self.holding or self.backlog:
-            self.backlog.append(data)
-            self.backlog_frames += n_frames
-            if self.backlog_frames > self.hub.queue_frames:
-                self.kick(
-                    f"it stopped reading: {self.backlog_frames} frames queued, more than "
-                    f"--queue-frames {self.hub.queue_frames}"
-                )
+            self._enqueue(data)
         else:
             assert self.transport is not None
             self.transport.write(data)
+
+    def _reply(self, text: bytes) -> None:
+        """Queue a reply: behind queued frames unless those are only held for the handshake."""
+        if self.closing:
+            return
+        if self.paused or (self.backlog and not self.holding):
+            self._enqueue(text)
+        else:
+            assert self.transport is not None
+            self.transport.write(text)
+
+    def _enqueue(self, data: bytes) -> None:
+        """Hold ``data`` in the hub; drop the client once more than ``queue_bytes`` wait for it.
+
+        What waits is the hub's backlog plus the transport's buffer. The transport buffer is
+        only written to when it is below its high-water mark, so a client that does not read
+        ends up here whatever it is sent, frames or replies.
+        """
+        assert self.transport is not None
+        self.backlog.append(data)
+        self.backlog_bytes += len(data)
+        queued = self.backlog_bytes + self.transport.get_write_buffer_size()
+        if queued > self.hub.queue_bytes:
+            self.kick(
+                f"it stopped reading: {queued} bytes queued for it, more than --queue-bytes "
+                f"{self.hub.queue_bytes}"
+            )
 
     def _flush_backlog(self) -> None:
         if self.closing or self.paused or self.holding or not self.backlog:
             return
         data = b"".join(self.backlog)
         self.backlog.clear()
-        self.backlog_frames = 0
+        self.backlog_bytes = 0
         assert self.transport is not None
         self.transport.write(data)
 
@@ -237,44 +431,54 @@ class _Client(asyncio.Protocol):
         self._flush_backlog()
 
     def kick(self, reason: str) -> None:
-        """Disconnect this client now, dropping what is queued for it, and log why."""
-        if self._begin_disconnect(reason):
+        """Disconnect this client now, dropping what is queued for it, and log why (once)."""
+        if self._begin_disconnect(reason, self.hub.log_drop):
             self.backlog.clear()
+            self.backlog_bytes = 0
             assert self.transport is not None
             self.transport.abort()
 
-    def _begin_disconnect(self, reason: str) -> bool:
+    def _begin_disconnect(self, reason: str, throttle: LogThrottle) -> bool:
         """Mark this client closing, leave the channel, log and record why; False if already closing."""
         if self.closing:
             return False
         self.closing = True
         self.close_reason = reason
-        log.warning("hub: disconnecting %s on channel %r: %s", self.peer, self.channel, reason)
+        throttle.log(logging.WARNING, "hub: disconnecting %s on channel %r: %s", self.peer, self.channel, reason)
         self._leave_channel()
+        self._not_idle()
         self.hub.record_disconnect(self.peer, self.channel, reason)
         return True
-
-    def _reply(self, text: bytes) -> None:
-        if not self.closing:
-            assert self.transport is not None
-            self.transport.write(text)
 
     def _reject(self, message: bytes, ts: bytes) -> None:
         """Answer a bad command; disconnect after too many."""
         self.bad_lines += 1
-        message = message.replace(b"<", b"(").replace(b">", b")")  # keep the reply one frame
-        log.info(
-            "hub: %s (channel %r): %s", self.peer, self.channel, message.decode("ascii", "replace")
+        self.hub.log_bad.log(
+            logging.INFO, "hub: %s (channel %r): %s", self.peer, self.channel,
+            message.decode("ascii", "replace"),
         )
-        self._reply(b"< error 000 %b hub: %b >" % (ts, message))
+        self._reply(error_reply(ts, message))
         if self.bad_lines >= self.hub.max_bad_lines:
-            self._reply(b"< error 000 %b hub: too many bad commands, closing >" % ts)
+            self._reply(error_reply(ts, b"too many bad commands, closing"))
             self._close_after_reply(f"sent {self.bad_lines} bad commands")
 
-    def _close_after_reply(self, reason: str) -> None:
-        if self._begin_disconnect(reason):
+    def _close_after_reply(self, reason: str, throttle: LogThrottle | None = None) -> None:
+        if self._begin_disconnect(reason, throttle or self.hub.log_drop):
+            self._close_transport()
+
+    def _close_transport(self) -> None:
+        """Close after the queued replies are sent; cut it if they are not taken in time."""
+        assert self.transport is not None
+        self._flush_backlog_for_close()
+        self.transport.close()
+        asyncio.get_running_loop().call_later(_CLOSE_GRACE_S, self.transport.abort)
+
+    def _flush_backlog_for_close(self) -> None:
+        if self.backlog and not self.paused:
             assert self.transport is not None
-            self.transport.close()  # flushes the replies first
+            self.transport.write(b"".join(self.backlog))
+        self.backlog.clear()
+        self.backlog_bytes = 0
 
     # -- channel membership --------------------------------------------------------------
     def _join_raw(self) -> None:
@@ -298,7 +502,7 @@ class _Client(asyncio.Protocol):
             self.mode = ClientMode.BCM
 
     # -- input ---------------------------------------------------------------------------
-    def data_received(self, data: bytes) -> None:  # the hot path, kept inline
+    def data_received(self, data: bytes) -> None:  # the hot path, kept flat
         if self.closing:
             return
         if self.discarding:
@@ -309,140 +513,76 @@ class _Client(asyncio.Protocol):
             self.discarding = False
         if self.rest:
             data = self.rest + data
-        pieces = data.split(b">")
-        rest = pieces.pop()
-        us = time.time_ns() // 1000
-        ts = b"%d.%06d" % (us // 1_000_000, us % 1_000_000)
+        pieces, rest = split_messages(data)
+        ts = timestamp(time.time_ns() // 1000)
         out: list[bytes] = []
-        hub = self.hub
-        norm_id = hub.norm_id
-        can_send = self.mode is not ClientMode.NO_BUS
+        norm_id = self.hub.norm_id
+        encoders = FRAME_COMMANDS if self.mode is not ClientMode.NO_BUS else {}
         for piece in pieces:
-            toks = piece.split()
             try:
-                if not toks or toks[0][:1] != b"<":
-                    raise BadCommand(
-                        b"'%b' is not a command: a command is a verb and its arguments in "
-                        b"angle brackets, e.g. 'send 123 2 11 22'" % sanitize(piece.strip())
-                    )
-                if toks[0] == b"<":
-                    del toks[0]
-                else:
-                    toks[0] = toks[0][1:]
-                if not toks:
-                    raise BadCommand(b"empty command: nothing between the angle brackets")
-                verb = toks[0]
-                if verb == b"send" and can_send:
-                    if (
-                        len(toks) < 3
-                        or len(toks[2]) != 1
-                        or not toks[2].isdigit()
-                        or toks[2] > b"8"
-                    ):
-                        raise BadCommand(
-                            b"send: expected 'send ID LEN B0 ..' with LEN 0..8 "
-                            b"(CAN FD frames use fdsend)"
-                        )
-                    length = toks[2][0] - 48
-                    ident = norm_id(toks[1])
-                    hexd = parse_data(toks[3:], length, b"send")
-                    out.append(b"< frame %b %b %b >" % (ident, ts, hexd))
-                elif verb == b"fdsend" and can_send:
-                    out.append(self._fdsend(toks, ts))
-                elif verb == b"sendrtr" and can_send:
-                    if (
-                        len(toks) != 3
-                        or len(toks[2]) != 1
-                        or not toks[2].isdigit()
-                        or toks[2] > b"8"
-                    ):
-                        raise BadCommand(b"sendrtr: expected 'sendrtr ID DLC' with DLC 0..8")
-                    out.append(b"< rtr %b %b %b >" % (norm_id(toks[1]), ts, toks[2]))
-                elif verb == b"senderror" and can_send:
-                    out.append(self._senderror(toks, ts))
-                else:
-                    if out:
-                        self._route(out)
-                        out = []
-                    self._command(toks, ts)
-                    can_send = self.mode is not ClientMode.NO_BUS
-                    if self.closing:
-                        return
+                toks = command_tokens(piece)
+                encode = encoders.get(toks[0])
+                if encode is not None:
+                    out.append(encode(toks, ts, norm_id))
+                    continue
+                if out:
+                    self._route(out)
+                    out = []
+                self._command(toks, ts)
+                encoders = FRAME_COMMANDS if self.mode is not ClientMode.NO_BUS else {}
             except BadCommand as exc:
                 if out:
                     self._route(out)
                     out = []
                 self._reject(exc.args[0], ts)
-                if self.closing:
-                    return
+            except Exception as exc:  # a bug here must cost one command, not the hub or the read
+                if out:
+                    self._route(out)
+                    out = []
+                self.hub.log_loop.log(logging.ERROR, "hub: internal error on a command from %s",
+                                      self.peer, exc_info=exc)
+                self._reject(b"internal error on this command (the hub logged it)", ts)
+            if self.closing:
+                return
         if out:
             self._route(out)
         if len(rest) > MAX_LINE_BYTES:
-            self.rest = b""
-            self.discarding = True
-            self._reject(
-                b"command longer than %d bytes without a closing angle bracket; discarded "
-                b"up to the next one" % MAX_LINE_BYTES,
+            rest = rest.lstrip()  # whitespace between commands is not part of one
+            if len(rest) >= MAX_LINE_BYTES:  # it cannot end within the limit
+                rest = b""
+                self.discarding = True
+                self._reject(
+                    b"command longer than %d bytes without a closing angle bracket; discarded "
+                    b"up to the next one" % MAX_LINE_BYTES,
+                    ts,
+                )
+        self.rest = rest
+
+    def _authenticate(self, toks: list[bytes], ts: bytes) -> None:
+        """Before the token: ``< hilbridge-auth TOKEN >`` or the connection is closed."""
+        token = self.hub.token
+        assert token is not None
+        if toks[0] != AUTH_VERB:
+            self._reply(error_reply(
                 ts,
-            )
+                b"this hub needs a token first: 'hilbridge-auth TOKEN' (the hilbridge interface "
+                b"sends $%b; python-can's stock socketcand client cannot join a hub with a "
+                b"token); closing" % TOKEN_ENV.encode(),
+            ))
+            self._close_after_reply(f"sent {sanitize(toks[0], 20).decode()!r} without the token",
+                                    self.hub.log_refuse)
+        elif len(toks) == 2 and hmac.compare_digest(toks[1], token):
+            self.authed = True
+            self._reply(OK)
         else:
-            self.rest = rest
-
-    def _fdsend(self, toks: list[bytes], ts: bytes) -> bytes:
-        # < fdsend ID FLAGS LEN data >, FLAGS hex, LEN decimal (as socketcand)
-        if len(toks) < 4:
-            raise BadCommand(b"fdsend: expected 'fdsend ID FLAGS LEN B0 ..'")
-        ident = self.hub.norm_id(toks[1])
-        flags_tok, len_tok = toks[2], toks[3]
-        try:
-            if len(flags_tok) > 2:
-                raise ValueError
-            flags = int.from_bytes(binascii.a2b_hex(flags_tok.zfill(2)), "big")
-        except (binascii.Error, ValueError):
-            raise BadCommand(
-                b"fdsend: FLAGS '%b' is not 1-2 hex digits" % sanitize(flags_tok)
-            ) from None
-        if flags & ~FD_FLAGS_ALLOWED:
-            raise BadCommand(
-                b"fdsend: FLAGS %02X has bits other than BRS 01, ESI 02, FDF 04" % flags
-            )
-        if not len_tok.isdigit() or int(len_tok) not in FD_LENGTHS:
-            raise BadCommand(
-                b"fdsend: LEN '%b' is not a CAN FD length (0-8, 12, 16, 20, 24, 32, 48, 64)"
-                % sanitize(len_tok)
-            )
-        length = int(len_tok)
-        hexd = parse_data(toks[4:], length, b"fdsend")
-        return b"< fdframe %b %02X %b %b >" % (ident, flags | FD_FLAG_FDF, ts, hexd)
-
-    def _senderror(self, toks: list[bytes], ts: bytes) -> bytes:
-        # < senderror CLASS [HEX] >: an error frame, CLASS the error class bits (CAN_ERR_*)
-        if len(toks) not in (2, 3):
-            raise BadCommand(b"senderror: expected 'senderror CLASS [DATA]'")
-        cls_tok = toks[1]
-        try:
-            if not 1 <= len(cls_tok) <= 8:
-                raise ValueError
-            cls = int.from_bytes(binascii.a2b_hex(cls_tok.rjust(8, b"0")), "big")
-        except (binascii.Error, ValueError):
-            raise BadCommand(
-                b"senderror: CLASS '%b' is not 1-8 hex digits" % sanitize(cls_tok)
-            ) from None
-        if cls > EXT_ID_MAX:
-            raise BadCommand(b"senderror: CLASS exceeds 1FFFFFFF")
-        data = b""
-        if len(toks) == 3:
-            data = toks[2]
-            if len(data) > 16 or len(data) % 2:
-                raise BadCommand(b"senderror: DATA must be 0-8 bytes as contiguous hex")
-            try:
-                binascii.a2b_hex(data)
-            except (binascii.Error, ValueError):
-                raise BadCommand(b"senderror: DATA is not hexadecimal") from None
-        return b"< error %03X %b %b >" % (cls, ts, data.upper())
+            self._reply(error_reply(ts, b"hilbridge-auth: wrong token; closing"))
+            self._close_after_reply("presented a wrong token", self.hub.log_refuse)
 
     def _command(self, toks: list[bytes], ts: bytes) -> None:
         """Non-frame commands (handshake, mode changes, extensions)."""
+        if not self.authed:
+            self._authenticate(toks, ts)
+            return
         verb = toks[0]
         args = toks[1:]
         mode = self.mode
@@ -450,53 +590,57 @@ class _Client(asyncio.Protocol):
             if mode is not ClientMode.NO_BUS:
                 raise BadCommand(b"open: channel %b is already open" % self.channel.encode())  # type: ignore[union-attr]
             if len(args) != 1 or not CHANNEL_RE.match(args[0]):
-                self._reply(
-                    b"< error 000 %b hub: open: expected 'open CHANNEL', CHANNEL 1-64 of "
-                    b"A-Z a-z 0-9 _ . : - >" % ts
-                )
+                self._reply(error_reply(
+                    ts,
+                    b"open: expected 'open CHANNEL', CHANNEL 1-64 of A-Z a-z 0-9 _ . : -",
+                ))
                 self._close_after_reply("bad open command")
                 return
             self.channel = args[0].decode()
             self.mode = ClientMode.BCM
-            self._reply(b"< ok >")
+            self._not_idle()
+            self._reply(OK)
             log.debug("hub: %s opened channel %r", self.peer, self.channel)
         elif verb == b"echo" and not args:
-            self._reply(b"< echo >")
+            self._reply(ECHO)
         elif verb == b"hilbridge":
-            if args != [b"1"]:
-                raise BadCommand(b"hilbridge: this hub speaks extension version 1: 'hilbridge 1'")
+            if args != [b"%d" % EXTENSION_VERSION]:
+                raise BadCommand(
+                    b"hilbridge: this hub speaks extension version %d: 'hilbridge %d'"
+                    % (EXTENSION_VERSION, EXTENSION_VERSION)
+                )
             self.extended = True
-            self._reply(b"< ok >")
+            self._reply(OK)
+        elif verb == AUTH_VERB:
+            # after admission (or on a hub without a token) the token changes nothing, but a
+            # wrong one is still refused, so a client never believes a bad token works
+            token = self.hub.token
+            if token is not None and not (len(args) == 1 and hmac.compare_digest(args[0], token)):
+                self._authenticate(toks, ts)
+                return
+            self._reply(OK)
         elif mode is ClientMode.NO_BUS:
-            if verb in (
-                b"send",
-                b"fdsend",
-                b"sendrtr",
-                b"senderror",
-                b"rawmode",
-                b"bcmmode",
-                b"recvown",
-            ):
+            if verb in _NEEDS_CHANNEL:
                 raise BadCommand(b"%b: open a channel first with 'open CHANNEL'" % verb)
             raise BadCommand(b"unknown command '%b'" % sanitize(verb))
         elif verb == b"rawmode" and not args:
             self._join_raw()
-            self._reply(b"< ok >")
+            self._reply(OK)
         elif verb == b"bcmmode" and not args:
             self._leave_channel()
-            self._reply(b"< ok >")
+            self._reply(OK)
         elif verb == b"ignore":
             # extension: < ignore ID ... > (empty: none) — frames with these IDs are not sent to
             # this client; a node that never reads a wire saves the wake-up and the parse
             if not self.extended:
                 raise BadCommand(b"ignore: an extension command; enable it first with 'hilbridge 1'")
             self.ignore = frozenset(self.hub.norm_id(t) for t in args)
-            self._reply(b"< ok >")
+            self._reply(OK)
         elif verb == b"recvown":
             if args not in ([b"0"], [b"1"]):
                 raise BadCommand(b"recvown: expected 'recvown 0' or 'recvown 1'")
             self.recvown = args[0] == b"1"
-            self._reply(b"< ok >")
+            self._reply(OK)
         elif verb in _UNSUPPORTED:
             raise BadCommand(
                 b"'%b' is a socketcand BCM/ISO-TP/control command; this hub implements raw "
@@ -507,8 +651,7 @@ class _Client(asyncio.Protocol):
 
     def _route(self, lines: list[bytes]) -> None:
         """Give one batch of frame lines from this client to the channel."""
-        n = len(lines)
-        self.hub.frames_in += n
+        self.hub.frames_in += len(lines)
         if self.mode is ClientMode.RAW:
             members = self.members
         elif self.channel is not None:
@@ -524,16 +667,39 @@ class _Client(asyncio.Protocol):
                 if self.recvown:
                     if self.extended:
                         if own is None:
-                            own = batch.replace(b"< ", b"< own")
-                        c.push(own, n)
+                            own = own_lines(batch)
+                        c.push(own)
                     else:
-                        c.push(batch, n)
+                        c.push(batch)
             elif c.ignore:
-                kept = [line for line in lines if line.split(b" ", 3)[2] not in c.ignore]
+                kept = [line for line in lines if line_id(line) not in c.ignore]
                 if kept:
-                    c.push(b"".join(kept), len(kept))
+                    c.push(b"".join(kept))
             else:
-                c.push(batch, n)
+                c.push(batch)
+
+
+def _fd_limit() -> int | None:
+    """The soft limit on open file descriptors (``ulimit -n``), None where there is none."""
+    if resource is None:
+        return None
+    soft = resource.getrlimit(resource.RLIMIT_NOFILE)[0]
+    return None if soft == resource.RLIM_INFINITY else int(soft)
+
+
+def _networks(allow: Iterable[str | Network]) -> tuple[Network, ...]:
+    nets = []
+    for item in allow:
+        if isinstance(item, ipaddress.IPv4Network | ipaddress.IPv6Network):
+            nets.append(item)
+            continue
+        try:
+            nets.append(ipaddress.ip_network(str(item).strip(), strict=False))
+        except ValueError:
+            raise ValueError(
+                f"allow: {item!r} is not a network; give an address or CIDR, e.g. 192.168.7.0/24"
+            ) from None
+    return tuple(nets)
 
 
 class HubServer:
@@ -542,14 +708,16 @@ class HubServer:
     Parameters
     ----------
     host : str
-        Address to bind; default loopback. A non-loopback address is allowed but logged.
+        Address or host name to bind; default loopback. ``""`` binds every interface. Every
+        address it resolves to is bound on one port and listed in :attr:`addresses`; each one
+        that is not loopback is logged as a warning.
     port : int
         TCP port; 0 picks a free one (:meth:`start` returns it).
     echo : bool
         Default for every client: receive its own frames back. A client overrides it with
         ``< recvown 0|1 >``.
-    queue_frames : int
-        Frames held for a client that does not read before the hub disconnects it.
+    queue_bytes : int
+        Bytes (frames and replies) waiting for one client before the hub disconnects it.
     handshake_grace_s : float
         python-can's stock socketcand client reads each handshake reply with a single
         ``recv`` and fails if a frame arrives in the same read as the ``< ok >`` of
@@ -557,6 +725,17 @@ class HubServer:
         held (not dropped) for this long after that ``< ok >``.
     max_bad_lines : int
         Malformed commands tolerated per connection.
+    max_clients : int, optional
+        Connections at most. Default :data:`DEFAULT_MAX_CLIENTS`, lowered to fit
+        ``ulimit -n``.
+    idle_timeout_s : float
+        A connection that has not opened a channel after this long is closed.
+    allow : iterable of str
+        Networks (``192.168.7.0/24``, ``10.0.0.5``, ``fd00::/8``) whose hosts may connect,
+        besides loopback; empty: any host that can reach the listening address.
+    token : str, optional
+        Shared secret: a client must send ``< hilbridge-auth TOKEN >`` before anything else.
+        Stock socketcand clients cannot, so they are refused.
     """
 
     def __init__(
@@ -565,30 +744,61 @@ class HubServer:
         port: int = DEFAULT_PORT,
         *,
         echo: bool = False,
-        queue_frames: int = DEFAULT_QUEUE_FRAMES,
+        queue_bytes: int = DEFAULT_QUEUE_BYTES,
         handshake_grace_s: float = DEFAULT_HANDSHAKE_GRACE_S,
         max_bad_lines: int = DEFAULT_MAX_BAD_LINES,
+        max_clients: int | None = None,
+        idle_timeout_s: float = DEFAULT_IDLE_TIMEOUT_S,
+        allow: Iterable[str | Network] = (),
+        token: str | None = None,
     ) -> None:
-        if queue_frames < 1:
-            raise ValueError(f"queue_frames must be >= 1, got {queue_frames}")
+        if queue_bytes < MAX_LINE_BYTES:
+            raise ValueError(f"queue_bytes must be >= {MAX_LINE_BYTES}, got {queue_bytes}")
         if not 0 <= port <= 65535:
             raise ValueError(f"port must be 0..65535, got {port}")
         if handshake_grace_s < 0:
             raise ValueError(f"handshake_grace_s must be >= 0 s, got {handshake_grace_s}")
         if max_bad_lines < 1:
             raise ValueError(f"max_bad_lines must be >= 1, got {max_bad_lines}")
+        if not idle_timeout_s > 0:
+            raise ValueError(f"idle_timeout_s must be > 0 s, got {idle_timeout_s}")
+        limit = _fd_limit()
+        fits = None if limit is None else max(1, limit - _RESERVED_FDS)
+        if max_clients is None:
+            max_clients = DEFAULT_MAX_CLIENTS if fits is None else min(DEFAULT_MAX_CLIENTS, fits)
+        elif max_clients < 1:
+            raise ValueError(f"max_clients must be >= 1, got {max_clients}")
+        elif fits is not None and max_clients > fits:
+            log.warning(
+                "hub: --max-clients %d is more than `ulimit -n` %d allows (%d); accepting will "
+                "fail when it runs out of file descriptors: raise `ulimit -n`",
+                max_clients, limit, fits,
+            )
+        token_bytes = None
+        if token is not None:
+            token_bytes = token.encode("ascii", "replace")
+            if not TOKEN_RE.match(token_bytes):
+                raise ValueError(
+                    "token: 16-256 printable ASCII characters without spaces, '<' or '>' expected"
+                )
         self.host = host
         self.port = port
+        self.max_clients = max_clients
         self._cond = threading.Condition()
         self._hub = _Hub(
             echo=echo,
-            queue_frames=queue_frames,
+            queue_bytes=queue_bytes,
             handshake_grace_s=handshake_grace_s,
             max_bad_lines=max_bad_lines,
+            max_clients=max_clients,
+            idle_timeout_s=idle_timeout_s,
+            allow=_networks(allow),
+            token=token_bytes,
             on_event=self._notify,
         )
+        self._addresses: list[tuple[str, int]] = []
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._server: asyncio.Server | None = None
+        self._servers: list[asyncio.Server] = []
         self._thread: threading.Thread | None = None
         self._stopped: asyncio.Event | None = None
         self._start_error: BaseException | None = None
@@ -596,9 +806,24 @@ class HubServer:
 
     # -- observation (thread-safe snapshots) -------------------------------------------
     @property
+    def addresses(self) -> list[tuple[str, int]]:
+        """Every ``(address, port)`` the hub listens on, once it does."""
+        return list(self._addresses)
+
+    @property
     def disconnects(self) -> list[Disconnect]:
-        """Clients the hub dropped (slow readers, bad input), oldest first."""
+        """The last clients the hub dropped or refused (up to 1024), oldest first."""
         return list(self._hub.disconnects)
+
+    @property
+    def token_required(self) -> bool:
+        """Clients must present the shared token."""
+        return self._hub.token is not None
+
+    @property
+    def disconnect_count(self) -> int:
+        """Clients dropped or refused so far."""
+        return self._hub.disconnect_count
 
     @property
     def frames_in(self) -> int:
@@ -629,27 +854,79 @@ class HubServer:
             self._cond.notify_all()
 
     # -- running -----------------------------------------------------------------------
+    def _bind(self, infos: list[tuple[Any, ...]]) -> list[socket.socket]:
+        """One listening socket per resolved address, all on one port (the first one's if 0)."""
+        socks: list[socket.socket] = []
+        port = self.port
+        try:
+            for family, kind, proto, _, sockaddr in infos:
+                s = socket.socket(family, kind, proto)
+                socks.append(s)
+                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                if family == socket.AF_INET6:  # so that 0.0.0.0 and :: can share the port
+                    s.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+                s.bind((sockaddr[0], port, *sockaddr[2:]))
+                if port == 0:
+                    port = s.getsockname()[1]
+                s.listen(128)
+                s.setblocking(False)
+        except BaseException:
+            for s in socks:
+                s.close()
+            raise
+        return socks
+
     async def _open(self) -> None:
-        self._loop = asyncio.get_running_loop()
+        self._loop = loop = asyncio.get_running_loop()
+        loop.set_exception_handler(self._hub.on_loop_error)
         self._stopped = asyncio.Event()
-        self._server = await self._loop.create_server(
-            lambda: _Client(self._hub), self.host, self.port, reuse_address=True
-        )
-        sock = self._server.sockets[0]
-        self.port = sock.getsockname()[1]
-        with contextlib.suppress(ValueError):
-            if not ipaddress.ip_address(self.host).is_loopback:
-                log.warning("hub: listening on %s, which is not a loopback address", self.host)
+        # "" is every interface (as for asyncio and socketserver); a name may give several
+        infos = await loop.getaddrinfo(self.host or None, self.port, type=socket.SOCK_STREAM,
+                                       flags=socket.AI_PASSIVE)
+        unique = list({info[4][:2]: info for info in infos}.values())
+        for attempt in range(8):  # port 0: a port free for the first address may be taken for the next
+            try:
+                socks = self._bind(unique)
+                break
+            except OSError:
+                if self.port != 0 or len(unique) == 1 or attempt == 7:
+                    raise
+        for s in socks:
+            self._servers.append(await loop.create_server(lambda: _Client(self._hub), sock=s))
+        self._addresses = [(str(s.getsockname()[0]), int(s.getsockname()[1])) for s in socks]
+        self.port = self._addresses[0][1]
+        self._warn_exposure()
+
+    def _warn_exposure(self) -> None:
+        hub = self._hub
+        guards = []
+        if hub.allow:
+            guards.append("only --allow " + " ".join(map(str, hub.allow)) + " besides loopback")
+        if hub.token is not None:
+            guards.append("a token required")
+        for addr, port in self._addresses:
+            ip = ipaddress.ip_address(addr.split("%", 1)[0])
+            if ip.is_loopback:
+                continue
+            where = "every interface" if ip.is_unspecified else "a network interface"
+            log.warning(
+                "hub: listening on %s, which is not a loopback address (%s): %s",
+                format_address(addr, port), where,
+                "; ".join(guards) if guards else
+                "any host that can reach it can join every channel; restrict it with --allow "
+                "and --token-file (docs/transports.md, threat model)",
+            )
 
     async def _close(self) -> None:
-        assert self._server is not None
-        self._server.close()
+        for server in self._servers:
+            server.close()
         for c in list(self._hub.clients):
             if c.transport is not None:
                 c.transport.abort()
-        await self._server.wait_closed()
+        for server in self._servers:
+            await server.wait_closed()
 
-    async def _main(self, ready: Callable[[str, int], None] | None) -> None:
+    async def _main(self, ready: Callable[[list[tuple[str, int]]], None] | None) -> None:
         try:
             await self._open()
         except BaseException as exc:
@@ -658,7 +935,7 @@ class HubServer:
             raise
         self._ready.set()
         if ready is not None:
-            ready(self.host, self.port)
+            ready(self.addresses)
         assert self._stopped is not None
         try:
             await self._stopped.wait()
@@ -703,8 +980,8 @@ class HubServer:
     def __exit__(self, *exc: object) -> None:
         self.stop()
 
-    def run_forever(self, ready: Callable[[str, int], None] | None = None) -> None:
-        """Run in the calling thread until SIGINT/SIGTERM; ``ready(host, port)`` once listening."""
+    def run_forever(self, ready: Callable[[list[tuple[str, int]]], None] | None = None) -> None:
+        """Run in the calling thread until SIGINT/SIGTERM; ``ready(addresses)`` once listening."""
 
         def request_stop() -> None:
             if self._stopped is not None:
@@ -723,7 +1000,7 @@ class HubServer:
 def format_address(host: str, port: int) -> str:
     """``HOST:PORT``, with brackets around an IPv6 host."""
     try:
-        if isinstance(ipaddress.ip_address(host), ipaddress.IPv6Address):
+        if isinstance(ipaddress.ip_address(host.split("%", 1)[0]), ipaddress.IPv6Address):
             return f"[{host}]:{port}"
     except ValueError:
         pass

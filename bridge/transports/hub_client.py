@@ -24,11 +24,15 @@ fd : bool
     dropped, as a Linux raw socket without ``CAN_RAW_FD_FRAMES`` drops them.
 connect_timeout_s : float
     How long to wait for the connection and each handshake reply.
+token : str, optional
+    The hub's shared token (``hilbridge hub --token-file``), sent first as
+    ``< hilbridge-auth TOKEN >``. Default: the environment variable ``HILBRIDGE_HUB_TOKEN``
+    (so it never has to be on a command line); none if that is unset or empty.
 """
 
 from __future__ import annotations
 
-import binascii
+import os
 import select
 import socket
 import threading
@@ -40,8 +44,27 @@ from typing import Any
 import can
 from can import CanProtocol
 
-from protocols.socketcand import DEFAULT_PORT, FD_FLAG_BRS, FD_FLAG_ESI
-from protocols.wires import FD_LENGTHS
+from protocols.socketcand import (
+    DEFAULT_PORT,
+    EXTENSION,
+    HI,
+    OK,
+    RAWMODE,
+    TOKEN_ENV,
+    BadLine,
+    HubRejected,
+    UnsendableFrame,
+    decode_line,
+    format_auth,
+    format_fdsend,
+    format_ignore,
+    format_open,
+    format_recvown,
+    format_send,
+    format_senderror,
+    format_sendrtr,
+    split_messages,
+)
 
 # below glibc's mmap threshold (128 KiB): a larger recv buffer is mapped and unmapped on every
 # call (~15 µs here instead of ~2 µs); the kernel holds the rest for the next call
@@ -62,6 +85,7 @@ class HubBus(can.BusABC):
         receive_own_messages: bool = False,
         fd: bool = False,
         connect_timeout_s: float = 5.0,
+        token: str | None = None,
         can_filters: can.typechecking.CanFilters | None = None,
         **kwargs: Any,
     ) -> None:
@@ -78,6 +102,22 @@ class HubBus(can.BusABC):
         self._error: can.CanOperationError | None = None
         self._send_lock = threading.Lock()
         self._batch: list[bytes] | None = None
+        if token is None:
+            token = os.environ.get(TOKEN_ENV) or None
+        try:
+            commands = [format_open(channel), EXTENSION, format_recvown(receive_own_messages),
+                        RAWMODE]
+        except UnsendableFrame as exc:
+            raise can.CanInitializationError(f"hilbridge: {exc}") from None
+        # (command, how an error names it): the token itself never goes into a message
+        handshake = [(c, c.decode()) for c in commands]
+        if token is not None:
+            try:
+                handshake.insert(0, (format_auth(token), "< hilbridge-auth … >"))
+            except UnsendableFrame as exc:
+                raise can.CanInitializationError(
+                    f"hilbridge: the token (token= or ${TOKEN_ENV}): {exc}"
+                ) from None
         try:
             sock = socket.create_connection((host, int(port)), timeout=connect_timeout_s)
         except OSError as exc:
@@ -88,15 +128,10 @@ class HubBus(can.BusABC):
         self._sock = sock
         try:
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-            self._expect(b"< hi >", "greeting")
-            for command in (
-                b"< open %b >" % channel.encode(),
-                b"< hilbridge 1 >",
-                b"< recvown %d >" % (1 if receive_own_messages else 0),
-                b"< rawmode >",
-            ):
+            self._expect(HI, "greeting")
+            for command, what in handshake:
                 sock.sendall(command)
-                self._expect(b"< ok >", command.decode())
+                self._expect(OK, what)
         except (OSError, can.CanInitializationError) as exc:
             sock.close()
             if isinstance(exc, can.CanInitializationError):
@@ -131,91 +166,24 @@ class HubBus(can.BusABC):
 
     # -- receiving ---------------------------------------------------------------------
     def _parse(self, chunk: bytes) -> None:
-        data = self._rest + chunk if self._rest else chunk
-        pieces = data.split(b">")
-        self._rest = pieces.pop()
+        pieces, self._rest = split_messages(self._rest + chunk if self._rest else chunk)
         if len(self._rest) > _MAX_PENDING_BYTES:
             raise can.CanOperationError(
                 f"hilbridge: {len(self._rest)} bytes from the hub without '>'; the stream is broken"
             )
         append = self._queue.append
         Message = can.Message
-        a2b = binascii.a2b_hex
         channel = self.channel
+        fd = self._fd
         for piece in pieces:
-            t = piece.split()
             try:
-                verb = t[1]
-                own = verb.startswith(b"own")
-                if own:
-                    verb = verb[3:]
-                if verb == b"frame":
-                    ident = t[2]
-                    append(
-                        Message(
-                            timestamp=float(t[3]),
-                            arbitration_id=int(ident, 16),
-                            is_extended_id=len(ident) == 8,
-                            data=a2b(t[4]) if len(t) > 4 else None,
-                            is_rx=not own,
-                            channel=channel,
-                        )
-                    )
-                elif verb == b"fdframe":
-                    if not self._fd:
-                        continue
-                    ident = t[2]
-                    flags = int(t[3], 16)
-                    append(
-                        Message(
-                            timestamp=float(t[4]),
-                            arbitration_id=int(ident, 16),
-                            is_extended_id=len(ident) == 8,
-                            data=a2b(t[5]) if len(t) > 5 else None,
-                            is_fd=True,
-                            bitrate_switch=bool(flags & FD_FLAG_BRS),
-                            error_state_indicator=bool(flags & FD_FLAG_ESI),
-                            is_rx=not own,
-                            channel=channel,
-                        )
-                    )
-                elif verb == b"rtr":
-                    ident = t[2]
-                    append(
-                        Message(
-                            timestamp=float(t[3]),
-                            arbitration_id=int(ident, 16),
-                            is_extended_id=len(ident) == 8,
-                            is_remote_frame=True,
-                            dlc=int(t[4]),
-                            is_rx=not own,
-                            channel=channel,
-                        )
-                    )
-                elif verb == b"error":
-                    if len(t) > 4 and t[4] == b"hub:":
-                        text = b" ".join(t[5:]).decode("ascii", "replace")
-                        raise can.CanOperationError(
-                            f"hilbridge: the hub rejected a command from this bus: {text}"
-                        )
-                    append(
-                        Message(
-                            timestamp=float(t[3]),
-                            arbitration_id=int(t[2], 16),
-                            is_error_frame=True,
-                            data=a2b(t[4]) if len(t) > 4 else None,
-                            is_rx=not own,
-                            channel=channel,
-                        )
-                    )
-                elif verb in (b"ok", b"echo"):
-                    continue
-                else:
-                    raise ValueError(f"unknown line type {verb!r}")
-            except can.CanOperationError as exc:
-                self._error = exc
+                r = decode_line(piece)
+            except HubRejected as exc:
+                self._error = can.CanOperationError(
+                    f"hilbridge: the hub rejected a command from this bus: {exc}"
+                )
                 return
-            except (IndexError, ValueError, binascii.Error) as exc:
+            except BadLine as exc:
                 err = can.CanOperationError(
                     f"hilbridge: cannot parse {piece.strip().decode('ascii', 'replace')!r}> "
                     f"from the hub: {exc}"
@@ -225,6 +193,24 @@ class HubBus(can.BusABC):
                 # dropped because the stream can no longer be trusted.
                 self._error = err
                 return
+            if r is None or (r.is_fd and not fd):
+                continue  # a reply, or an FD frame this bus did not ask for (as CAN_RAW_FD_FRAMES)
+            append(
+                Message(
+                    timestamp=r.timestamp,
+                    arbitration_id=r.arbitration_id,
+                    is_extended_id=r.is_extended_id,
+                    data=r.data,
+                    is_fd=r.is_fd,
+                    bitrate_switch=r.bitrate_switch,
+                    error_state_indicator=r.error_state_indicator,
+                    is_remote_frame=r.is_remote_frame,
+                    dlc=r.dlc if r.is_remote_frame else None,
+                    is_error_frame=r.is_error_frame,
+                    is_rx=not r.own,
+                    channel=channel,
+                )
+            )
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         queue = self._queue
@@ -264,49 +250,23 @@ class HubBus(can.BusABC):
 
     # -- sending -----------------------------------------------------------------------
     def _format(self, msg: can.Message) -> bytes:
-        aid = msg.arbitration_id
-        ext = msg.is_extended_id
-        if ext:
-            if not 0 <= aid <= 0x1FFFFFFF:
-                raise ValueError(
-                    f"hilbridge: extended CAN ID {aid:#x} is out of range 0..0x1FFFFFFF"
-                )
-        elif not 0 <= aid <= 0x7FF:
-            raise ValueError(
-                f"hilbridge: standard CAN ID {aid:#x} is out of range 0..0x7FF "
-                "(set is_extended_id=True for 29-bit IDs)"
-            )
-        ident = b"%08X" % aid if ext else b"%03X" % aid
-        data = msg.data
-        n = len(data)
+        data = bytes(msg.data)
         if msg.is_error_frame:
-            if n > 8:
-                raise ValueError(f"hilbridge: an error frame carries at most 8 data bytes, got {n}")
-            return b"< senderror %X %b >" % (aid, binascii.b2a_hex(data))
+            return format_senderror(msg.arbitration_id, data)
         if msg.is_remote_frame:
             if msg.is_fd:
-                raise ValueError("hilbridge: CAN FD has no remote frames")
-            if not 0 <= msg.dlc <= 8:
-                raise ValueError(f"hilbridge: remote frame DLC {msg.dlc} is not 0..8")
-            return b"< sendrtr %b %d >" % (ident, msg.dlc)
+                raise UnsendableFrame("CAN FD has no remote frames")
+            return format_sendrtr(msg.arbitration_id, msg.is_extended_id, msg.dlc)
         if msg.is_fd:
             if not self._fd:
                 raise can.CanOperationError(
                     "hilbridge: a CAN FD frame on a bus opened without fd=True"
                 )
-            if n not in FD_LENGTHS:
-                raise ValueError(
-                    f"hilbridge: {n} bytes is not a CAN FD length (0-8, 12, 16, 20, 24, 32, 48, 64)"
-                )
-            flags = (FD_FLAG_BRS if msg.bitrate_switch else 0) | (
-                FD_FLAG_ESI if msg.error_state_indicator else 0
+            return format_fdsend(
+                msg.arbitration_id, msg.is_extended_id, data,
+                brs=msg.bitrate_switch, esi=msg.error_state_indicator,
             )
-            return b"< fdsend %b %X %d %b >" % (ident, flags, n, binascii.b2a_hex(data))
-        if n > 8:
-            raise ValueError(
-                f"hilbridge: classic CAN frame with {n} data bytes; set is_fd=True for CAN FD"
-            )
-        return b"< send %b %d %b >" % (ident, n, binascii.b2a_hex(data))
+        return format_send(msg.arbitration_id, msg.is_extended_id, data)
 
     def begin_batch(self) -> None:
         """Collect the following sends and write them in one go at :meth:`end_batch`.
@@ -327,8 +287,7 @@ class HubBus(can.BusABC):
         The hub-side counterpart of a reader that would drop them anyway: no wake-up, no parse.
         Frames of any other ID, including unknown ones, still arrive.
         """
-        fmt = b"%08X" if extended else b"%03X"
-        self._write(b"< ignore %b >" % b" ".join(fmt % i for i in sorted(ids)), None)
+        self._write(format_ignore(ids, extended), None)
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
         """Send ``msg``. ``timeout`` bounds the wait for socket space before the first byte."""

@@ -155,7 +155,7 @@ def open_buses(busmap: BusMap, harness: Harness, names: Sequence[str], *,
                 raise ValueError(f"no channel given for harness bus {name!r} (use --bus {name}=CHANNEL)")
             if ch not in by_channel:
                 fd = any(harness.bus(n).fd for n in names if busmap.channels.get(n) == ch)
-                kwargs = dict(busmap.kwargs)
+                kwargs = busmap.bus_kwargs()
 
                 def make(ch: str = ch, fd: bool = fd, kwargs: dict[str, Any] = kwargs) -> can.BusABC:
                     return can.Bus(interface=busmap.interface, channel=ch, fd=fd, **kwargs)
