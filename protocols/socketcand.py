@@ -116,7 +116,7 @@ def command_tokens(piece: bytes) -> list[bytes]:
     The length limit applies here, to every command however it arrived (in one read or many).
     """
     if len(piece) >= MAX_LINE_BYTES:  # cheap test first; whitespace between commands is free
-        n = len(piece.strip()) + 1
+        n = len(piece.lstrip()) + 1  # from its "<" to its ">"
         if n > MAX_LINE_BYTES:
             raise BadCommand(
                 b"command of %d bytes is longer than %d; discarded" % (n, MAX_LINE_BYTES)

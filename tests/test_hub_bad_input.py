@@ -10,123 +10,15 @@ from __future__ import annotations
 
 import logging
 import re
-import select
 import socket
 import threading
-import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 
 import can
 import pytest
 
-from bridge.transports.hub import HubServer
+from tests._hub_clients import CHANNEL, Bench, RawClient, make_bench
 from tests.transport_fixtures import collect, drain
-
-CHANNEL = "bad"
-
-
-class RawClient:
-    """A hand-driven TCP client of the hub."""
-
-    def __init__(self, port: int, rcvbuf_bytes: int | None = None) -> None:
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-        if rcvbuf_bytes is not None:
-            self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf_bytes)
-        self.sock.connect(("127.0.0.1", port))
-        self.buf = b""
-        assert self.reply() == b"< hi >"
-
-    @property
-    def address(self) -> str:
-        host, port = self.sock.getsockname()[:2]
-        return f"{host}:{port}"
-
-    def send(self, data: bytes) -> None:
-        self.sock.sendall(data)
-
-    def reply(self, timeout_s: float = 5.0) -> bytes:
-        """The next ``< … >`` from the hub."""
-        deadline = time.monotonic() + timeout_s
-        while b">" not in self.buf:
-            left = deadline - time.monotonic()
-            readable, _, _ = select.select([self.sock], [], [], max(0.0, left))
-            if not readable:
-                raise AssertionError(
-                    f"no reply from the hub within {timeout_s} s (have {self.buf!r})"
-                )
-            chunk = self.sock.recv(4096)
-            if not chunk:
-                raise AssertionError(f"hub closed the connection (have {self.buf!r})")
-            self.buf += chunk
-        end = self.buf.index(b">") + 1
-        line, self.buf = self.buf[:end].strip(), self.buf[end:]
-        return line
-
-    def open_raw(self, channel: str = CHANNEL) -> None:
-        self.send(b"< open %b >" % channel.encode())
-        assert self.reply() == b"< ok >"
-        self.send(b"< rawmode >")
-        assert self.reply() == b"< ok >"
-
-    def is_closed_by_hub(self, timeout_s: float = 5.0) -> bool:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            readable, _, _ = select.select([self.sock], [], [], 0.1)
-            if readable:
-                try:
-                    if not self.sock.recv(65536):
-                        return True
-                except ConnectionResetError:
-                    return True
-        return False
-
-    def close(self) -> None:
-        self.sock.close()
-
-
-@dataclass
-class Bench:
-    hub: HubServer
-    port: int
-    sender: can.BusABC
-    receivers: list[can.BusABC]
-    counter: int = 0
-
-    def bus_still_works(self) -> None:
-        """One frame from the good sender reaches every good receiver, and nothing else does."""
-        self.counter += 1
-        msg = can.Message(
-            arbitration_id=0x7A0, is_extended_id=False, data=self.counter.to_bytes(4, "little")
-        )
-        self.sender.send(msg)
-        for r in self.receivers:
-            got = r.recv(timeout=5)
-            assert got is not None, f"{r.channel_info} received nothing"
-            assert (got.arbitration_id, bytes(got.data), got.is_error_frame) == (
-                0x7A0,
-                bytes(msg.data),
-                False,
-            )
-            assert r.recv(timeout=0) is None
-
-
-def make_bench(**hub_kwargs: object) -> Iterator[Bench]:
-    hub = HubServer(port=0, **hub_kwargs)  # type: ignore[arg-type]
-    port = hub.start()
-    sender = can.Bus(interface="hilbridge", channel=CHANNEL, port=port, fd=True)
-    receivers = [
-        can.Bus(interface="hilbridge", channel=CHANNEL, port=port, fd=True),
-        can.Bus(interface="socketcand", channel=CHANNEL, host="127.0.0.1", port=port),
-    ]
-    bench = Bench(hub, port, sender, receivers)
-    try:
-        bench.bus_still_works()
-        yield bench
-    finally:
-        for b in [sender, *receivers]:
-            b.shutdown()
-        hub.stop()
 
 
 @pytest.fixture

@@ -90,7 +90,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         nargs="+",
         default=[],
         metavar="CIDR",
-        help="only hosts in these networks may connect (besides loopback), e.g. 192.168.7.0/24",
+        help="only hosts in these networks may connect, e.g. 192.168.7.0/24 127.0.0.1 (list "
+        "loopback too if local clients should connect)",
     )
     hub.add_argument(
         "--token-file",

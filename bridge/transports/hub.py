@@ -53,6 +53,7 @@ import asyncio
 import collections
 import contextlib
 import enum
+import errno
 import hmac
 import ipaddress
 import logging
@@ -104,8 +105,12 @@ DEFAULT_MAX_BAD_LINES = 16
 DEFAULT_HANDSHAKE_GRACE_S = 0.1
 #: Connections at most (lowered to fit the process's file-descriptor limit).
 DEFAULT_MAX_CLIENTS = 512
-#: File descriptors kept free for everything else when the limit is derived from ``ulimit -n``.
-_RESERVED_FDS = 32
+#: Connections the event loop accepts in one go (asyncio's accept loop and the listen queue);
+#: each holds a file descriptor before the hub can refuse it.
+_ACCEPT_BACKLOG = 100
+#: File descriptors kept free when the connection cap is derived from ``ulimit -n``: one
+#: accept burst plus the process's own (listeners, event loop, standard streams, logs).
+_RESERVED_FDS = _ACCEPT_BACKLOG + 32
 #: Seconds a connection may stay without opening a channel.
 DEFAULT_IDLE_TIMEOUT_S = 30.0
 #: Transport buffer above which the hub stops writing to a client and queues bytes itself.
@@ -247,13 +252,11 @@ class _Hub:
         return ident
 
     def allowed(self, peer: object) -> bool:
-        """Loopback always; any other peer only inside an ``allow`` network (if any are given)."""
+        """Any peer if ``allow`` is empty, else only peers inside one of its networks."""
         if not self.allow:
             return True
         ip = _peer_ip(peer)
-        if ip is None:
-            return False
-        return ip.is_loopback or any(ip in net for net in self.allow)
+        return ip is not None and any(ip in net for net in self.allow)
 
     def record_disconnect(self, peer: str, channel: str | None, reason: str) -> None:
         self.disconnects.append(Disconnect(peer, channel, reason))
@@ -731,8 +734,9 @@ class HubServer:
     idle_timeout_s : float
         A connection that has not opened a channel after this long is closed.
     allow : iterable of str
-        Networks (``192.168.7.0/24``, ``10.0.0.5``, ``fd00::/8``) whose hosts may connect,
-        besides loopback; empty: any host that can reach the listening address.
+        Networks (``192.168.7.0/24``, ``10.0.0.5``, ``fd00::/8``) whose hosts may connect;
+        loopback only if listed (``127.0.0.0/8``, ``::1``). Empty: any host that can reach
+        the listening address.
     token : str, optional
         Shared secret: a client must send ``< hilbridge-auth TOKEN >`` before anything else.
         Stock socketcand clients cannot, so they are refused.
@@ -861,15 +865,24 @@ class HubServer:
         try:
             for family, kind, proto, _, sockaddr in infos:
                 s = socket.socket(family, kind, proto)
+                try:
+                    s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                    if family == socket.AF_INET6:  # so that 0.0.0.0 and :: can share the port
+                        s.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
+                    s.bind((sockaddr[0], port, *sockaddr[2:]))
+                except OSError as exc:
+                    s.close()
+                    # a family this machine does not have (IPv6 off) is no reason to fail the rest
+                    if len(infos) == 1 or exc.errno not in (errno.EAFNOSUPPORT, errno.EADDRNOTAVAIL):
+                        raise
+                    log.warning("hub: not listening on %s: %s", format_address(sockaddr[0], port), exc)
+                    continue
                 socks.append(s)
-                s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                if family == socket.AF_INET6:  # so that 0.0.0.0 and :: can share the port
-                    s.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 1)
-                s.bind((sockaddr[0], port, *sockaddr[2:]))
                 if port == 0:
                     port = s.getsockname()[1]
-                s.listen(128)
                 s.setblocking(False)
+            if not socks:
+                raise OSError(errno.EADDRNOTAVAIL, f"no address of {self.host!r} can be bound")
         except BaseException:
             for s in socks:
                 s.close()
@@ -892,7 +905,8 @@ class HubServer:
                 if self.port != 0 or len(unique) == 1 or attempt == 7:
                     raise
         for s in socks:
-            self._servers.append(await loop.create_server(lambda: _Client(self._hub), sock=s))
+            self._servers.append(await loop.create_server(lambda: _Client(self._hub), sock=s,
+                                                          backlog=_ACCEPT_BACKLOG))
         self._addresses = [(str(s.getsockname()[0]), int(s.getsockname()[1])) for s in socks]
         self.port = self._addresses[0][1]
         self._warn_exposure()
@@ -901,7 +915,7 @@ class HubServer:
         hub = self._hub
         guards = []
         if hub.allow:
-            guards.append("only --allow " + " ".join(map(str, hub.allow)) + " besides loopback")
+            guards.append("only --allow " + " ".join(map(str, hub.allow)) + " may connect")
         if hub.token is not None:
             guards.append("a token required")
         for addr, port in self._addresses:
