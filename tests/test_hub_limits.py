@@ -68,7 +68,7 @@ def test_a_client_that_sends_echo_and_never_reads_is_dropped_and_logged_once(
                 except OSError:  # the hub cut the connection
                     break
                 sent += len(chunk)
-            assert bench.hub.wait_until(lambda h: any(d.peer == address for d in h.disconnects))
+            assert bench.hub.wait_until(lambda h, a=address: any(d.peer == a for d in h.disconnects))
         (d,) = [d for d in bench.hub.disconnects if d.peer == address]
         assert "it stopped reading" in d.reason and "more than --queue-bytes 65536" in d.reason
         assert [r.levelname for r in caplog.records if address in r.getMessage()] == ["WARNING"]
