@@ -227,8 +227,7 @@ def run_hub_fuzz(port: int, n_inputs: int, seed: int, batch: int = 50,
     fuzz_in, raw_in = _LineReader(fuzz), _LineReader(raw)
     stream = mutants(seed)
     next_mark = {GOOD_ID: 0, FUZZ_ID: 0, SYNC_ID: 0}
-    predicted: list[int] = []  # frames of each mutant, by the codec
-    mutants_sent: list[bytes] = []
+    pending: dict[int, tuple[bytes, int]] = {}  # mutant k -> (it, its frames by the codec)
     since_marker = 0  # frames of the fuzz client since its last marker
     seen_bus = {GOOD_ID: 0, FUZZ_ID: 0, SYNC_ID: 0}
     try:
@@ -238,8 +237,7 @@ def run_hub_fuzz(port: int, n_inputs: int, seed: int, batch: int = 50,
             parts = []
             for i in range(n):
                 mutant = next(stream)
-                predicted.append(predicted_frames(mutant))
-                mutants_sent.append(mutant)
+                pending[counts.inputs + i] = (mutant, predicted_frames(mutant))
                 parts += [mutant, b">", _marker(FUZZ_ID, counts.inputs + i)]
             parts.append(_marker(SYNC_ID, b))
             payload = b"".join(parts)
@@ -264,11 +262,11 @@ def run_hub_fuzz(port: int, n_inputs: int, seed: int, batch: int = 50,
                     if mark is None:
                         since_marker += 1
                     elif mark[0] == FUZZ_ID:
-                        k = mark[1]
-                        if k < len(predicted) and since_marker != predicted[k]:
+                        mutant, frames_of_it = pending.pop(mark[1], (b"?", -1))
+                        if since_marker != frames_of_it:
                             counts.findings.append(
-                                f"mutant {k} gave {since_marker} frames, the codec accepts "
-                                f"{predicted[k]}: {mutants_sent[k][:80]!r}"
+                                f"mutant {mark[1]} gave {since_marker} frames, the codec accepts "
+                                f"{frames_of_it}: {mutant[:80]!r}"
                             )
                         since_marker = 0
                     if mark is not None:

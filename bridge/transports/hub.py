@@ -385,23 +385,26 @@ class _Client(asyncio.Protocol):
     # -- output ------------------------------------------------------------------------
     def push(self, data: bytes) -> None:
         """Queue frame lines for this client (held during the handshake grace)."""
-        if self.closing:
+        transport = self.transport
+        assert transport is not None
+        # is_closing: the peer reset the connection and connection_lost is still to come
+        if self.closing or transport.is_closing():
             return
         if self.paused or self.holding or self.backlog:
             self._enqueue(data)
         else:
-            assert self.transport is not None
-            self.transport.write(data)
+            transport.write(data)
 
     def _reply(self, text: bytes) -> None:
         """Queue a reply: behind queued frames unless those are only held for the handshake."""
-        if self.closing:
+        transport = self.transport
+        assert transport is not None
+        if self.closing or transport.is_closing():
             return
         if self.paused or (self.backlog and not self.holding):
             self._enqueue(text)
         else:
-            assert self.transport is not None
-            self.transport.write(text)
+            transport.write(text)
 
     def _enqueue(self, data: bytes) -> None:
         """Hold ``data`` in the hub; drop the client once more than ``queue_bytes`` wait for it.
