@@ -301,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
                         "end": round(samples[-1][1], 1) if samples else None,
                         "peak_per_third": peak_thirds, "bounded": bounded},
         "hub_cpu_s": round(cpu, 1),
-        "attacks": {k: vars(a) for k, a in attacks.items()},
+        "attacks": {k: {**vars(a), "lines_per_s": round(a.lines_sent / elapsed)}
+                    for k, a in attacks.items()},
         "hub_log_lines": levels,
         "hub_log_bytes": len(log_text),
         "hub_tracebacks": log_text.count("Traceback"),

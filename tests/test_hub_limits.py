@@ -23,6 +23,7 @@ import can
 import pytest
 
 import bridge.transports.hub as hub_mod
+from bridge.cli.hub import read_token
 from bridge.experiments.registry import experiment_rig
 from bridge.rig.orchestrate import run_rig
 from bridge.transports.busmap import Transport
@@ -388,3 +389,26 @@ def test_a_runs_own_hub_needs_its_token_which_is_on_no_command_line(
     assert isinstance(argv, list) and len(argv) == 3
     assert all(str(seen["token"]).encode() not in a for a in argv)
     assert seen["in_env"] == [True, True, True]
+
+
+def test_the_token_file_must_exist_and_should_be_private(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.delenv(TOKEN_ENV, raising=False)
+    with pytest.raises(ValueError, match="create one with: python3 -c"):
+        read_token(tmp_path / "missing.token")
+    empty = tmp_path / "empty.token"
+    empty.write_text("\n")
+    with pytest.raises(ValueError, match="is empty"):
+        read_token(empty)
+    shared = tmp_path / "shared.token"
+    shared.write_text(TOKEN + "\n")
+    shared.chmod(0o644)
+    with caplog.at_level(logging.WARNING, logger="bridge.transports.hub"):
+        assert read_token(shared) == TOKEN
+    assert "can be read by other users (mode 644): chmod 600 it" in caplog.text
+    assert read_token(None) is None
+    monkeypatch.setenv(TOKEN_ENV, TOKEN)
+    assert read_token(None) == TOKEN
+    with pytest.raises(ValueError, match="16-256 printable ASCII"):
+        HubServer(port=0, token="short")

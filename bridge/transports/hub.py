@@ -105,12 +105,16 @@ DEFAULT_MAX_BAD_LINES = 16
 DEFAULT_HANDSHAKE_GRACE_S = 0.1
 #: Connections at most (lowered to fit the process's file-descriptor limit).
 DEFAULT_MAX_CLIENTS = 512
-#: Connections the event loop accepts in one go (asyncio's accept loop and the listen queue);
-#: each holds a file descriptor before the hub can refuse it.
-_ACCEPT_BACKLOG = 100
-#: File descriptors kept free when the connection cap is derived from ``ulimit -n``: one
-#: accept burst plus the process's own (listeners, event loop, standard streams, logs).
-_RESERVED_FDS = _ACCEPT_BACKLOG + 32
+#: Connections the event loop accepts in one go (asyncio's accept loop); each holds a file
+#: descriptor before the hub can admit or refuse it, and a storm of connects can have a few
+#: bursts in flight.
+_ACCEPT_BURST = 16
+#: Connections the kernel holds for the hub to accept (the listen queue).
+_LISTEN_QUEUE = 128
+#: File descriptors kept free when the connection cap is derived from ``ulimit -n``: a few
+#: accept bursts plus the process's own (listeners, event loop, standard streams, logs); at
+#: most half of a small limit.
+_RESERVED_FDS = 4 * _ACCEPT_BURST + 32
 #: Seconds a connection may stay without opening a channel.
 DEFAULT_IDLE_TIMEOUT_S = 30.0
 #: Transport buffer above which the hub stops writing to a client and queues bytes itself.
@@ -770,7 +774,7 @@ class HubServer:
         if not idle_timeout_s > 0:
             raise ValueError(f"idle_timeout_s must be > 0 s, got {idle_timeout_s}")
         limit = _fd_limit()
-        fits = None if limit is None else max(1, limit - _RESERVED_FDS)
+        fits = None if limit is None else max(1, limit - min(_RESERVED_FDS, limit // 2))
         if max_clients is None:
             max_clients = DEFAULT_MAX_CLIENTS if fits is None else min(DEFAULT_MAX_CLIENTS, fits)
         elif max_clients < 1:
@@ -908,8 +912,11 @@ class HubServer:
                 if self.port != 0 or len(unique) == 1 or attempt == 7:
                     raise
         for s in socks:
+            # asyncio uses its backlog both for listen() and as the accept burst; the burst is
+            # kept small (descriptors), the kernel queue is set back to its full length
             self._servers.append(await loop.create_server(lambda: _Client(self._hub), sock=s,
-                                                          backlog=_ACCEPT_BACKLOG))
+                                                          backlog=_ACCEPT_BURST))
+            s.listen(_LISTEN_QUEUE)
         self._addresses = [(str(s.getsockname()[0]), int(s.getsockname()[1])) for s in socks]
         self.port = self._addresses[0][1]
         self._warn_exposure()
