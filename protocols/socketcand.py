@@ -192,7 +192,8 @@ IdParser = Callable[[bytes], bytes]
 
 def encode_send(toks: list[bytes], ts: bytes, norm_id: IdParser = parse_id) -> bytes:
     """``< send ID LEN B0 … >`` -> ``< frame ID TS DATA >``."""
-    if len(toks) < 3 or _small_decimal(toks[2], 1) is None or toks[2] > b"8":
+    # the hot path of the hub: LEN checked inline (one ASCII digit 0-8), no helper call
+    if len(toks) < 3 or len(toks[2]) != 1 or not toks[2].isdigit() or toks[2] > b"8":
         raise BadCommand(
             b"send: expected 'send ID LEN B0 ..' with LEN 0..8 (CAN FD frames use fdsend)"
         )
@@ -401,6 +402,10 @@ def _seconds(tok: bytes) -> float:
     return float(tok)
 
 
+# a Received without the generated __new__ (a Python call): the client decodes every frame
+_received = tuple.__new__
+
+
 def decode_line(piece: bytes) -> Received | None:
     """One message from the hub (its text before the ``>``): a frame, or None (``ok``, ``echo``).
 
@@ -412,25 +417,26 @@ def decode_line(piece: bytes) -> Received | None:
         if t[0] != b"<":
             raise ValueError("a line starts with '< '")
         verb = t[1]
-        own = verb.startswith(b"own")
+        own = verb[:3] == b"own"
         if own:
             verb = verb[3:]
-        if verb == b"frame":
-            ident = t[2]
-            return Received(
-                _hex_int(ident, 8), len(ident) == 8, _seconds(t[3]),
+        if verb == b"frame":  # the common case, inline
+            ident, ts = t[2], t[3]
+            if len(ident) > 8 or len(ts) > 32:
+                raise ValueError("ID or timestamp too long")
+            return _received(Received, (
+                int(ident, 16), len(ident) == 8, float(ts),
                 binascii.a2b_hex(t[4]) if len(t) > 4 else b"", own,
-            )
+                False, False, False, False, 0, False,
+            ))
         if verb == b"fdframe":
             ident = t[2]
             flags = _hex_int(t[3], 2)
-            return Received(
+            return _received(Received, (
                 _hex_int(ident, 8), len(ident) == 8, _seconds(t[4]),
                 binascii.a2b_hex(t[5]) if len(t) > 5 else b"", own,
-                is_fd=True,
-                bitrate_switch=bool(flags & FD_FLAG_BRS),
-                error_state_indicator=bool(flags & FD_FLAG_ESI),
-            )
+                True, bool(flags & FD_FLAG_BRS), bool(flags & FD_FLAG_ESI), False, 0, False,
+            ))
         if verb == b"rtr":
             ident = t[2]
             dlc = _hex_int(t[4], 1)

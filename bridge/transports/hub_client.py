@@ -193,24 +193,38 @@ class HubBus(can.BusABC):
                 # dropped because the stream can no longer be trusted.
                 self._error = err
                 return
-            if r is None or (r.is_fd and not fd):
-                continue  # a reply, or an FD frame this bus did not ask for (as CAN_RAW_FD_FRAMES)
-            append(
-                Message(
-                    timestamp=r.timestamp,
-                    arbitration_id=r.arbitration_id,
-                    is_extended_id=r.is_extended_id,
-                    data=r.data,
-                    is_fd=r.is_fd,
-                    bitrate_switch=r.bitrate_switch,
-                    error_state_indicator=r.error_state_indicator,
-                    is_remote_frame=r.is_remote_frame,
-                    dlc=r.dlc if r.is_remote_frame else None,
-                    is_error_frame=r.is_error_frame,
-                    is_rx=not r.own,
-                    channel=channel,
+            if r is None:
+                continue  # a reply
+            if not (r.is_fd or r.is_remote_frame or r.is_error_frame):  # classic: the hot path
+                append(
+                    Message(
+                        timestamp=r.timestamp,
+                        arbitration_id=r.arbitration_id,
+                        is_extended_id=r.is_extended_id,
+                        data=r.data,
+                        is_rx=not r.own,
+                        channel=channel,
+                    )
                 )
-            )
+            elif r.is_fd and not fd:
+                continue  # an FD frame this bus did not ask for (as without CAN_RAW_FD_FRAMES)
+            else:
+                append(
+                    Message(
+                        timestamp=r.timestamp,
+                        arbitration_id=r.arbitration_id,
+                        is_extended_id=r.is_extended_id,
+                        data=r.data,
+                        is_fd=r.is_fd,
+                        bitrate_switch=r.bitrate_switch,
+                        error_state_indicator=r.error_state_indicator,
+                        is_remote_frame=r.is_remote_frame,
+                        dlc=r.dlc if r.is_remote_frame else None,
+                        is_error_frame=r.is_error_frame,
+                        is_rx=not r.own,
+                        channel=channel,
+                    )
+                )
 
     def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
         queue = self._queue
