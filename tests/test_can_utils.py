@@ -49,9 +49,11 @@ pytestmark = pytest.mark.vcan
 CHANNEL = "vcan0"
 REPO = Path(__file__).resolve().parents[1]
 DURATION_S = 0.3  # simulated: past the start of the groove (0.1 s), ~2,000 frames
-#: Deadline for a condition (candump listening, the rig past its boot) in the VM, where three
-#: node processes take 20-60 s to import before they send anything.
-WAIT_S = 300.0
+#: Deadline for a condition (candump listening, the rig past its boot) and the nodes' input
+#: timeout in the VM, where the three node processes take 20-60 s to import before they send
+#: anything, and several minutes when the host is busy (measured: over 120 s at load 10 on
+#: 2 cores).
+WAIT_S = 600.0
 #: A frame candump must show before the run starts: proof that it is listening. Not a harness ID.
 MARKER = "7FE#C0FFEE"
 HARNESS = experiment_rig("linear-groove").harness
@@ -119,7 +121,7 @@ def vcan_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any
             with contextlib.redirect_stderr(stderr):
                 rc = main(["run", "linear-groove", "--compensation", "deflection", "--transport", "socketcan",
                            "--duration", str(DURATION_S), "--seed", "3", "--record", str(record),
-                           "--summary", str(summary), "--quiet", "--set", "run.input_timeout_s=120"])
+                           "--summary", str(summary), "--quiet", "--set", f"run.input_timeout_s={WAIT_S:g}"])
         finally:
             done.set()
             injector.join(WAIT_S)

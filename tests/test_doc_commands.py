@@ -60,16 +60,18 @@ def _params() -> list[object]:
     return params
 
 
-def _inputs(cwd: Path) -> dict[str, list[can.Message]]:
-    """Write every file a doc line may read; return the frames each holds."""
+def _input(cwd: Path, name: str) -> list[can.Message]:
+    """Write the file ``name`` a doc line reads (test traffic, or a short run's recording for
+    run.mcap); return the frames it holds."""
+    if name == "run.mcap":
+        run_experiment("linear-groove", transport=Transport.VIRTUAL, duration_s=0.01, seed=1,
+                       record=cwd / name, show_progress=False)
+        return list(can.LogReader(cwd / name))
     frames = thesis_frames(0.005)
-    for name in ("trace.mcap", "capture.log"):  # capture.log: candump -L text
-        with can.Logger(cwd / name) as log:
-            for m in frames:
-                log(m)
-    run_experiment("linear-groove", transport=Transport.VIRTUAL, duration_s=0.01, seed=1,
-                   record=cwd / "run.mcap", show_progress=False)
-    return {"trace.mcap": frames, "capture.log": frames, "run.mcap": list(can.LogReader(cwd / "run.mcap"))}
+    with can.Logger(cwd / name) as log:  # by suffix: .mcap (ours), .log (candump -L text), …
+        for m in frames:
+            log(m)
+    return frames
 
 
 def _wire(msgs: list[can.Message]) -> list[tuple[int, bool, bool, bytes]]:
@@ -140,7 +142,6 @@ def _frames_on_disk(path: Path) -> int:
 
 def _logger(argv: list[str], cwd: Path) -> None:
     out = cwd / argv[argv.index("-f") + 1]
-    out.unlink(missing_ok=True)  # an input of other lines: this one writes it
     iface, channel = argv[argv.index("-i") + 1], argv[argv.index("-c") + 1]
     msgs = [m for m in thesis_frames(0.003) if m.channel == "sensor"]
     if iface == "hilbridge":
@@ -164,10 +165,9 @@ def _logger(argv: list[str], cwd: Path) -> None:
     assert _wire(got) == _wire(msgs), err
 
 
-def _player(argv: list[str], cwd: Path, inputs: dict[str, list[can.Message]]) -> None:
-    src = argv[-1]
+def _player(argv: list[str], cwd: Path) -> None:
     iface, channel = argv[argv.index("-i") + 1], argv[argv.index("-c") + 1]
-    want = inputs[src]
+    want = _input(cwd, argv[-1])
     got: list[can.Message] = []
     with can.Bus(interface=iface, channel=channel, fd=True) as rx:
         proc = _popen(argv, cwd)
@@ -181,24 +181,24 @@ def _player(argv: list[str], cwd: Path, inputs: dict[str, list[can.Message]]) ->
     assert _wire(got) == _wire(want)
 
 
-def _logconvert(argv: list[str], cwd: Path, inputs: dict[str, list[can.Message]]) -> None:
+def _logconvert(argv: list[str], cwd: Path) -> None:
     src, dst = argv[1], argv[2]
+    want = _input(cwd, src)
     p = subprocess.run([str(BIN / argv[0]), *argv[1:]], cwd=cwd, capture_output=True, text=True,
                        timeout=TOOL_TIMEOUT_S, check=False)
     assert p.returncode == 0, p.stderr
-    assert _wire(_read(cwd / dst)) == _wire(inputs[src])
+    assert _wire(_read(cwd / dst)) == _wire(want)
 
 
 @pytest.mark.parametrize("argv", _params())
 def test_doc_command_runs_as_written(argv: list[str], tmp_path: Path) -> None:
-    inputs = _inputs(tmp_path)
     tool = argv[0]
     if tool == "can_logger":
         _logger(argv, tmp_path)
     elif tool == "can_player":
-        _player(argv, tmp_path, inputs)
+        _player(argv, tmp_path)
     else:
-        _logconvert(argv, tmp_path, inputs)
+        _logconvert(argv, tmp_path)
 
 
 def test_the_doc_has_lines_of_every_tool() -> None:
