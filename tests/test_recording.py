@@ -15,8 +15,12 @@ from typing import Any
 
 import can
 import numpy as np
+import orjson
 import pytest
 from mcap.reader import make_reader
+from mcap.records import Channel
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
 
 from bridge.analysis.groove import profile_hash, run_data, summarize
 from bridge.analysis.hashing import logs_hash
@@ -45,9 +49,16 @@ def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     return {"path": path, "rig": rig, "out": out, "summary": summary}
 
 
+def _origin_ns(path: Path) -> int:
+    """What the file's log times count from (metadata run.time_origin_ns)."""
+    return int(load_recording(path).metadata["run"]["time_origin_ns"])
+
+
 def _messages(path: Path, prefix: str) -> list[tuple[str, int, dict[str, Any]]]:
+    """(topic, virtual time = log time − time origin, payload) in file order."""
+    origin = _origin_ns(path)
     with path.open("rb") as f:
-        return [(ch.topic, m.log_time, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages(
+        return [(ch.topic, m.log_time - origin, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages(
             log_time_order=False) if ch.topic.startswith(prefix)]
 
 
@@ -153,9 +164,73 @@ def test_events_and_notes(recorded: dict[str, Any]) -> None:
     for node, stats in out.stats.items():
         mine = [(m["t_s"], m["message"]) for _, _, m in notes if m["name"] == node]
         assert mine == sorted([(float(t), str(x)) for t, x in stats["notes"]], key=lambda n: n[0])
-    for _, log_time, m in notes:
-        assert log_time == round(m["t_s"] * 1e9) == m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"]
+    origin = _origin_ns(path)
+    for _, log_time, m in notes:  # foxglove.Log's timestamp is the log time, t_s the virtual time
+        assert log_time == round(m["t_s"] * 1e9) == m["timestamp"]["sec"] * 10**9 + m["timestamp"]["nsec"] - origin
         assert m["level"] in (2, 3, 4)
+
+
+def test_a_streaming_reader_sees_log_time_go_forward(recorded: dict[str, Any]) -> None:
+    """Read as a stream (mcap's StreamReader: records in file order, no index), every channel's log
+    time never steps back, nor the file's outside /notes (the nodes' notes are only known when the
+    run ends, so they come last, in order among themselves); python-can's reader sees every bus's
+    timestamps go forward."""
+    topics: dict[int, str] = {}
+    last: dict[str, int] = {}
+    newest = messages = 0
+    with recorded["path"].open("rb") as f:
+        for record in StreamReader(f).records:
+            if isinstance(record, Channel):
+                topics[record.id] = record.topic
+            elif isinstance(record, McapMessage):
+                topic = topics[record.channel_id]
+                assert record.log_time >= last.get(topic, 0), topic
+                last[topic] = record.log_time
+                if topic != "/notes":
+                    assert record.log_time >= newest, topic
+                    newest = record.log_time
+                messages += 1
+    assert messages > 2000 and {"/can/sensor", "/can/control", "/signals/force", "/notes"} <= set(last)
+    stamps: dict[str, float] = {}
+    for msg in can.LogReader(str(recorded["path"])):
+        assert msg.timestamp >= stamps.get(str(msg.channel), 0.0)
+        stamps[str(msg.channel)] = msg.timestamp
+    result = load_recording(recorded["path"]).metadata["result"]
+    assert result["late_messages"] == "0" and float(result["max_lateness_s"]) < 0.2  # the default horizon
+
+
+def test_time_origin_wall_or_zero(tmp_path: Path) -> None:
+    """One run into two files: log times from the wall clock at the start (the default) or from zero;
+    the same messages at the same virtual times, payloads in virtual time either way."""
+    rig = experiment_rig("linear-groove", compensation="deflection", duration_s=0.05, seed=3)
+    before = time.time_ns()
+    wall = RunRecorder(tmp_path / "wall.mcap", rig, experiment="linear-groove", writer="thread")
+    after = time.time_ns()
+    zero = RunRecorder(tmp_path / "zero.mcap", rig, experiment="linear-groove", writer="thread", time_origin="zero")
+
+    def both(bus: str, msg: can.Message, sent: bool) -> None:
+        wall.on_frame(bus, msg, sent)
+        zero.on_frame(bus, msg, sent)
+
+    out = run_rig(rig, Transport.VIRTUAL, on_frame=both)
+    wall.finish(out, None)
+    zero.finish(out, None)
+    meta = {name: load_recording(tmp_path / f"{name}.mcap").metadata["run"] for name in ("wall", "zero")}
+    assert meta["zero"]["time_origin"] == "zero" and meta["zero"]["time_origin_ns"] == "0"
+    assert meta["wall"]["time_origin"] == "wall" and before <= int(meta["wall"]["time_origin_ns"]) <= after
+    w, z = _messages(tmp_path / "wall.mcap", "/"), _messages(tmp_path / "zero.mcap", "/")
+    with (tmp_path / "zero.mcap").open("rb") as f:  # zero: the log time is the virtual time itself
+        assert [m.log_time for _, _, m in make_reader(f).iter_messages(log_time_order=False)] == [t for _, t, _ in z]
+    strip = [(t, v, {**m, "timestamp": None} if t == "/notes" else m) for t, v, m in w]
+    assert strip == [(t, v, {**m, "timestamp": None} if t == "/notes" else m) for t, v, m in z]
+    frames = [m for t, _, m in z if t.startswith("/can/")]
+    assert frames and all(m["timestamp"] < 1.0 for m in frames)  # virtual seconds in the payload
+
+
+def test_a_bad_time_origin_is_refused(tmp_path: Path) -> None:
+    with pytest.raises(ValueError, match="time_origin must be one of wall, zero"):
+        RunRecorder(tmp_path / "x.mcap", experiment_rig("linear-groove"), experiment="linear-groove",
+                    time_origin="epoch")
 
 
 def test_mcap_library_reads_it(recorded: dict[str, Any]) -> None:
@@ -252,8 +327,9 @@ def test_process_writer_writes_what_the_thread_writer_writes(recorded: dict[str,
     rec.finish(out, recorded["summary"])
 
     def everything(p: Path) -> list[tuple[str, int, bytes]]:
-        with p.open("rb") as f:
-            return [(ch.topic, m.log_time, m.data) for _, ch, m in make_reader(f).iter_messages(log_time_order=False)]
+        # the notes' foxglove timestamps hold the wall-clock origin, which differs between the two files
+        return [(t, v, orjson.dumps({**m, "timestamp": None}) if t == "/notes" else orjson.dumps(m))
+                for t, v, m in _messages(p, "/")]
 
     assert everything(path) == everything(recorded["path"])
     assert logs_hash(load_recording(path).require_run().logs) == recorded["summary"]["logs_sha256"]
@@ -301,15 +377,22 @@ def test_listener_hears_every_frame_of_other_processes_buses() -> None:
     senders = {n: can.Bus(interface="virtual", channel=ch) for n, ch in busmap.channels.items()}
     try:
         force, control = rig.harness.wire("force"), rig.harness.event("control")
+        # frames not of the harness (an extended ID, a wrong length), sent first so they are read
+        # before the last frame of the run: passed on, but counted apart
+        senders["sensor"].send(can.Message(arbitration_id=force.can_id, is_extended_id=True, data=bytes(64),
+                                           is_fd=True))
+        senders["sensor"].send(can.Message(arbitration_id=force.can_id, is_extended_id=False, data=bytes(2)))
         for _ in range(50):
-            senders["sensor"].send(can.Message(arbitration_id=force.can_id, data=bytes(64), is_fd=True))
-            senders["control"].send(can.Message(arbitration_id=control.can_id, data=bytes(8)))
+            senders["sensor"].send(can.Message(arbitration_id=force.can_id, is_extended_id=False, data=bytes(64),
+                                               is_fd=True))
+            senders["control"].send(can.Message(arbitration_id=control.can_id, is_extended_id=False, data=bytes(8)))
         assert lst.finish(100) == 0
+        assert lst.foreign == 2
     finally:
         for b in senders.values():
             b.shutdown()
     assert sorted(set(got)) == sorted({("sensor", force.can_id), ("control", control.can_id)})
-    assert len(got) == 100
+    assert len(got) == 102
 
 
 # --- interrupting `hilbridge run --record` ---------------------------------------------------

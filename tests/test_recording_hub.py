@@ -22,8 +22,10 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 def _signals(path: Path) -> list[tuple[str, int, dict[str, Any]]]:
+    """(topic, virtual time = log time − the file's time origin, payload), sorted."""
+    origin = int(load_recording(path).metadata["run"]["time_origin_ns"])
     with path.open("rb") as f:
-        out = [(ch.topic, m.log_time, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages(
+        out = [(ch.topic, m.log_time - origin, json.loads(m.data)) for _, ch, m in make_reader(f).iter_messages(
             log_time_order=False) if ch.topic.startswith("/signals/")]
     return sorted(out, key=lambda m: (m[0], m[1]))
 

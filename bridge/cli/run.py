@@ -9,6 +9,7 @@ from pathlib import Path
 
 from bridge.cli.common import add_param_args, add_run_args, fail
 from bridge.experiments.registry import EXPERIMENTS, Compensation
+from bridge.recording.format import TIME_ORIGINS
 from bridge.rig.config import parse_sets
 from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError
@@ -32,6 +33,10 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
     r.add_argument("--summary", type=Path, help="write the summary JSON here")
     r.add_argument("--report", type=Path, metavar="DIR", help="write plots and report.md here")
     r.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every frame and signal to MCAP")
+    r.add_argument("--time-origin", choices=TIME_ORIGINS, default="wall",
+                   help="the recording's log times count from the wall clock at the start (wall, default: a viewer "
+                        "shows when the run happened) or from zero (log time = virtual time); messages keep the "
+                        "virtual time either way")
     r.add_argument("--hub", metavar="HOST:PORT", help="use a running hub instead of starting one")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     add_run_args(r)
@@ -60,7 +65,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             transport=Transport(args.transport), duration_s=args.duration, config=config,
             values=values, seed=args.seed, report_dir=args.report, record=args.record,
             hub_address=hub, show_progress=not args.quiet, realtime=realtime_options(args),
-            hardware=hardware if args.realtime else None,
+            hardware=hardware if args.realtime else None, time_origin=args.time_origin,
         )
     except (ParamError, ValueError) as exc:
         return fail(str(exc))

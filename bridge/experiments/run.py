@@ -39,8 +39,12 @@ def run_experiment(
     show_progress: bool = True,
     realtime: Any = False,
     hardware: Any = None,
+    time_origin: str = "wall",
 ) -> dict[str, Any]:
     """Run an experiment end to end and return its summary.
+
+    ``time_origin``: what the recording's log times count from (``record``; "wall" or "zero",
+    :class:`bridge.recording.recorder.RunRecorder`).
 
     ``realtime``: every node in its own process on the wall clock (True or a
     :class:`bridge.runtime.realtime.RealtimeOptions`, bridge/runtime/realtime.py);
@@ -62,7 +66,7 @@ def run_experiment(
         from bridge.recording.mcap_io import terminate_as_interrupt
         from bridge.recording.recorder import RunRecorder
 
-        recorder = RunRecorder(record, rig, experiment=name)
+        recorder = RunRecorder(record, rig, experiment=name, time_origin=time_origin)
         stop_signals = terminate_as_interrupt()  # SIGTERM unwinds like Ctrl-C: the file gets closed
     with stop_signals:
         try:

@@ -9,6 +9,9 @@ if TYPE_CHECKING:
 
 
 RUN_FORMAT = "hilbridge.run.v1"
+#: What a run recording's log_time counts from (RunRecorder time_origin, hilbridge run --time-origin):
+#: the wall clock when the recording started, or zero (log_time = virtual time, the epoch in a viewer).
+TIME_ORIGINS = ("wall", "zero")
 SIGNAL_BLOCK_SCHEMA_PREFIX = "hilbridge.signal_block."
 NOTE_TOPIC = "/notes"
 NOTE_SCHEMA_NAME = "foxglove.Log"  # Foxglove's Log panel shows these
@@ -17,7 +20,7 @@ NOTE_SCHEMA: dict[str, Any] = {
     "description": "A note of a node runtime (program step, mode change, fault, input ended), in virtual time",
     "type": "object",
     "properties": {
-        "timestamp": {"type": "object", "title": "time", "properties": {
+        "timestamp": {"type": "object", "title": "time: the log time (time origin + virtual time)", "properties": {
             "sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0, "maximum": 999999999}}},
         "level": {"type": "integer", "description": "2 INFO, 3 WARNING (saturation, timeouts), 4 ERROR (faults)"},
         "message": {"type": "string"},

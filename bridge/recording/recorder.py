@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import binascii
 import contextlib
+import heapq
 import io
 import json
 import os
@@ -84,6 +85,7 @@ from bridge.recording.format import (
     NOTE_TOPIC,
     RUN_FORMAT,
     SIGNAL_BLOCK_SCHEMA_PREFIX,
+    TIME_ORIGINS,
     RecordingError,
     note_level,
 )
@@ -147,14 +149,73 @@ def _use_fast_chunks(writer: Any) -> bool:
 
 
 class _RunMcap(McapRecorder):
-    """McapRecorder plus writing pre-encoded JSON payloads (the raw-frame hot path)."""
+    """McapRecorder plus pre-encoded JSON payloads (the raw-frame hot path), in log-time order.
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    Messages come as frames arrive, stamped in virtual time, which is not log-time order: wires
+    of different rates interleave (a 10-sample force frame is stamped with its last sample), and
+    a signal block is written when its ``block_s`` is complete, stamped with its first sample.
+    So every message is held in a heap and written once ``horizon_ns`` of newer virtual time
+    has arrived: each channel and the whole file then go forward in log time, which streaming
+    readers (``mcap cat``, ``can.LogReader``, Foxglove over a stream) need. A message older than
+    the last one written (it came later than the horizon allows) is written at that last time
+    and counted in :attr:`late`; its payload keeps its own time. Memory: the messages of one
+    horizon. ``log_time`` = ``origin_ns`` + virtual time (0: the epoch; the wall clock at the
+    start: a viewer shows the run when it happened).
+    """
+
+    def __init__(self, *args: Any, origin_ns: int, horizon_ns: int, **kwargs: Any) -> None:
         super().__init__(*args, **kwargs)
         self.fast_chunks = _use_fast_chunks(self._writer)
+        self.origin_ns = origin_ns
+        self.horizon_ns = horizon_ns
+        self.late = 0  # messages written at a later time than their own (see the class doc)
+        self.max_lateness_ns = 0  # the most a message arrived behind the newest one
+        self._held: list[tuple[int, int, int, bytes]] = []  # heap of (virtual ns, arrival, channel, payload)
+        self._arrivals = 0
+        self._newest_ns = 0
+        self._written_ns = 0
 
     def write_payload(self, cid: int, payload: bytes, log_time_ns: int) -> None:
         self._add(cid, payload, log_time_ns, log_time_ns)
+
+    def _add(self, cid: int, payload: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """Hold a message stamped ``log_time_ns`` (virtual); write what is now ``horizon_ns`` old."""
+        if log_time_ns > self._newest_ns:
+            self._newest_ns = log_time_ns
+        elif self._newest_ns - log_time_ns > self.max_lateness_ns:
+            self.max_lateness_ns = self._newest_ns - log_time_ns
+        heapq.heappush(self._held, (log_time_ns, self._arrivals, cid, payload))
+        self._arrivals += 1
+        due = self._newest_ns - self.horizon_ns
+        held = self._held
+        while held and held[0][0] <= due:
+            self._write_held(*heapq.heappop(held))
+
+    def _write_held(self, t_ns: int, _arrival: int, cid: int, payload: bytes) -> None:
+        if t_ns < self._written_ns:
+            self.late += 1
+            t_ns = self._written_ns
+        self._written_ns = t_ns
+        t = self.origin_ns + t_ns
+        super()._add(cid, payload, t, t)
+
+    def drain(self) -> None:
+        """Write every message still held, in order (at the end of the run)."""
+        while self._held:
+            self._write_held(*heapq.heappop(self._held))
+
+    def write_known_at_end(self, topic: str, payload: Mapping[str, Any], t_ns: int) -> None:
+        """A message only known when the run has ended (the nodes' notes), at its own virtual time:
+        its channel stays in order, but it lies before the file's last messages."""
+        cid = self.channel_id(topic)
+        assert cid is not None  # internal: registered by the caller
+        t = self.origin_ns + t_ns
+        super()._add(cid, orjson.dumps(payload), t, t)
+
+    def stop(self) -> None:
+        if not self._stopped:
+            self.drain()
+        super().stop()
 
     def channel_id(self, topic: str) -> int | None:
         return self._channels.get(topic)
@@ -211,6 +272,12 @@ class RunRecorder:
     batch_frames : frames sent to the writer process at a time
     chunk_bytes, chunk_span_s, compression : passed to :class:`McapRecorder`
     timeout_s : longest wait for the writer to finish the file
+    time_origin : what ``log_time`` counts from: "wall" (default: the wall clock when the
+        recording starts, so a viewer shows the run when it happened) or "zero" (virtual time
+        itself: the epoch, 1970-01-01). Either way every payload keeps the virtual time and
+        metadata ``run`` has ``time_origin`` and ``time_origin_ns``.
+    reorder_s : virtual time a message is held so the file goes forward in log time
+        (:class:`_RunMcap`); more than the most any message arrives behind a newer one
 
     Use: :meth:`on_frame` for every frame (one caller at a time), then :meth:`finish`
     with the run's output, or :meth:`abort` if the run failed.
@@ -243,7 +310,13 @@ class RunRecorder:
         compression: str = "zstd",
         timeout_s: float = 600.0,
         writer: str = "auto",
+        time_origin: str = "wall",
+        reorder_s: float = 0.2,
     ) -> None:
+        if time_origin not in TIME_ORIGINS:
+            raise ValueError(f"time_origin must be one of {', '.join(TIME_ORIGINS)}, got {time_origin!r}")
+        if not reorder_s >= 0:
+            raise ValueError(f"reorder_s must be >= 0 s, got {reorder_s}")
         if not block_s > 0:
             raise ValueError(f"block_s must be > 0 s, got {block_s}")
         if batch_frames < 1:
@@ -268,8 +341,10 @@ class RunRecorder:
         except OSError as exc:
             raise RecordingError(f"{path}: cannot create the recording: {exc.strerror or exc}") from exc
         self._link: _ProcessLink | _ThreadLink = _ProcessLink() if writer == "process" else _ThreadLink()
+        origin_ns = time.time_ns() if time_origin == "wall" else 0
         opts = {"block_s": block_s, "chunk_bytes": chunk_bytes, "chunk_span_s": chunk_span_s,
-                "compression": compression}
+                "compression": compression, "time_origin": time_origin, "origin_ns": origin_ns,
+                "reorder_ns": round(reorder_s * 1e9)}
         self._send(("open", str(self.path), rig, experiment, opts))
 
     @property
@@ -499,7 +574,7 @@ class _Writer:
     """The recording process: decodes the frames it is sent and writes the MCAP file."""
 
     def __init__(self, path: str, rig: Rig, experiment: str, *, block_s: float, chunk_bytes: int,
-                 chunk_span_s: float, compression: str) -> None:
+                 chunk_span_s: float, compression: str, time_origin: str, origin_ns: int, reorder_ns: int) -> None:
         self.path = path
         self.harness = rig.harness
         self.frames = 0
@@ -512,11 +587,13 @@ class _Writer:
         meta = {
             "run": {"format": RUN_FORMAT, "experiment": experiment, "seed": str(p["run.seed"]),
                     "software": f"hilbridge {__version__}", "rig": rig.spec.name,
-                    "compensation": str(p.get("pmac.compensation", "")), "block_s": repr(block_s)},
+                    "compensation": str(p.get("pmac.compensation", "")), "block_s": repr(block_s),
+                    "time_origin": time_origin, "time_origin_ns": str(origin_ns)},
             "rig": {k: repr(v) if isinstance(v, float) else str(v) for k, v in sorted(p.as_dict().items())},
         }
         self._mcap = _RunMcap(path, metadata=meta, harness=self.harness, chunk_bytes=chunk_bytes,
-                              chunk_span_s=chunk_span_s, compression=compression)
+                              chunk_span_s=chunk_span_s, compression=compression, origin_ns=origin_ns,
+                              horizon_ns=reorder_ns)
         self._mcap.add_attachment("rig.toml", rig.to_toml().encode(), "application/toml")
         self._decoder = FrameDecoder(self.harness)
         block_ns = round(block_s * 1e9)
@@ -541,6 +618,7 @@ class _Writer:
 
     def counts(self) -> dict[str, Any]:
         return {"frames_recorded": self.frames, "run_frames": self.run_frames, "unknown_frames": self.unknown_frames,
+                "late_messages": self._mcap.late,
                 "bad_frames": self.bad_frames, "decode_errors": list(self.decode_errors[:20]),
                 "frames_by_bus": dict(self.frames_by_bus)}
 
@@ -677,13 +755,15 @@ class _Writer:
     def _write_end(self, run: Mapping[str, Any], summary: Mapping[str, Any] | None) -> None:
         """Notes, logs, statistics, summary, result; ``run`` as RunRecorder.finish sends it."""
         mcap = self._mcap
+        mcap.drain()
         mcap.add_channel(NOTE_TOPIC, NOTE_SCHEMA_NAME, NOTE_SCHEMA)
         notes = [(max(0, round(float(t_s) * 1e9)), node, str(text))
                  for node, stats in run["stats"].items() for t_s, text in stats.get("notes", [])]
         for t_ns, node, text in sorted(notes, key=lambda n: n[0]):
-            mcap.write(NOTE_TOPIC, {"timestamp": {"sec": t_ns // 10**9, "nsec": t_ns % 10**9},
-                                    "level": note_level(text), "message": text, "name": node, "file": "", "line": 0,
-                                    "t_s": t_ns / 1e9}, t_ns)
+            stamp = mcap.origin_ns + t_ns  # foxglove.Log's own time: the log time
+            mcap.write_known_at_end(NOTE_TOPIC, {"timestamp": {"sec": stamp // 10**9, "nsec": stamp % 10**9},
+                                                 "level": note_level(text), "message": text, "name": node,
+                                                 "file": "", "line": 0, "t_s": t_ns / 1e9}, t_ns)
         mcap.flush()
         cctx = zstandard.ZstdCompressor(level=3)
         for node, logs in run["logs"].items():
@@ -698,7 +778,10 @@ class _Writer:
 
     def _write_result(self, status: str, reason: str, run: Mapping[str, Any] | None,
                       summary: Mapping[str, Any] | None = None) -> None:
+        self._mcap.drain()
         result = {"status": status, "frames_recorded": str(self.frames),
+                  "late_messages": str(self._mcap.late),
+                  "max_lateness_s": repr(self._mcap.max_lateness_ns / 1e9),
                   "unknown_frames": str(self.unknown_frames), "decode_errors": str(self.bad_frames),
                   "frames_by_bus": json.dumps(self.frames_by_bus, sort_keys=True)}
         if reason:
