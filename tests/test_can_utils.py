@@ -73,14 +73,17 @@ def _cansend(frame: str) -> None:
     subprocess.run([_can_utils("cansend"), CHANNEL, frame], check=True, timeout=60, capture_output=True)
 
 
-def _wait_for_line(path: Path, text: str, proc: subprocess.Popen[bytes]) -> None:
+def _wait_until_listening(path: Path, proc: subprocess.Popen[bytes]) -> None:
+    """cansend the MARKER every 0.5 s until candump has written it: then it is listening (a
+    frame sent before it bound its socket is not in the capture)."""
     deadline = time.monotonic() + WAIT_S
     while time.monotonic() < deadline:
         assert proc.poll() is None, f"candump exited ({proc.returncode}): {proc.stderr.read() if proc.stderr else ''!r}"
-        if text in path.read_text(errors="replace"):
+        _cansend(MARKER)
+        if MARKER in path.read_text(errors="replace"):
             return
-        time.sleep(0.05)  # polling the capture file, not synchronising
-    pytest.fail(f"candump did not write {text!r} to {path} within {WAIT_S} s")
+        time.sleep(0.5)  # the pace of the markers; the wait is for the file's content
+    pytest.fail(f"candump did not write {MARKER!r} to {path} within {WAIT_S} s")
 
 
 def _inject_when_running(done: threading.Event, errors: list[str]) -> None:
@@ -111,8 +114,7 @@ def vcan_run(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Any
         candump = subprocess.Popen(["stdbuf", "-oL", _can_utils("candump"), "-L", CHANNEL], stdout=out,
                                    stderr=subprocess.PIPE)
     try:
-        _cansend(MARKER)
-        _wait_for_line(capture, MARKER, candump)
+        _wait_until_listening(capture, candump)
         done, errors = threading.Event(), []
         injector = threading.Thread(target=_inject_when_running, args=(done, errors), daemon=True)
         injector.start()
@@ -204,7 +206,8 @@ def test_cantools_decodes_the_capture_with_our_dbc(vcan_run: dict[str, Any]) -> 
             values += 1
             mismatches += got[name] != pytest.approx(value, rel=1e-12, abs=0)
     assert values > MIN_VALUES and mismatches == 0
-    assert refused == 1 + len(FOREIGN_FRAMES)  # the marker and the injected frames
+    markers = vcan_run["capture"].read_text().count(f" {CHANNEL} {MARKER}")
+    assert markers >= 1 and refused == markers + len(FOREIGN_FRAMES)  # the markers and the injected frames
 
 
 def test_the_run_reports_the_injected_frames(vcan_run: dict[str, Any]) -> None:

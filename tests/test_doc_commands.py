@@ -24,9 +24,7 @@ import can
 import pytest
 from _traffic import thesis_frames
 
-from bridge.experiments.run import run_experiment
 from bridge.recording.mcap_io import McapTruncatedWarning
-from bridge.transports.busmap import Transport
 from bridge.transports.hub import HubServer
 
 REPO = Path(__file__).resolve().parents[1]
@@ -61,12 +59,9 @@ def _params() -> list[object]:
 
 
 def _input(cwd: Path, name: str) -> list[can.Message]:
-    """Write the file ``name`` a doc line reads (test traffic, or a short run's recording for
-    run.mcap); return the frames it holds."""
-    if name == "run.mcap":
-        run_experiment("linear-groove", transport=Transport.VIRTUAL, duration_s=0.01, seed=1,
-                       record=cwd / name, show_progress=False)
-        return list(can.LogReader(cwd / name))
+    """Write the file ``name`` a doc line reads (thesis-harness test traffic; for run.mcap too:
+    python-can's tools read only a run recording's frames, and a run in the VM would cost a
+    minute of imports); return the frames it holds."""
     frames = thesis_frames(0.005)
     with can.Logger(cwd / name) as log:  # by suffix: .mcap (ours), .log (candump -L text), …
         for m in frames:

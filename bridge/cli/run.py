@@ -7,9 +7,10 @@ import json
 import sys
 from pathlib import Path
 
-from bridge.cli.common import add_param_args, add_run_args, fail
+from bridge.cli.common import add_param_args, add_run_args, fail, port_number
 from bridge.experiments.registry import EXPERIMENTS, Compensation
-from bridge.recording.format import TIME_ORIGINS
+from bridge.recording.format import TIME_ORIGINS, RecordingError
+from bridge.recording.live import DEFAULT_PORT
 from bridge.rig.config import parse_sets
 from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError
@@ -37,10 +38,18 @@ def register(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
                    help="the recording's log times count from the wall clock at the start (wall, default: a viewer "
                         "shows when the run happened) or from zero (log time = virtual time); messages keep the "
                         "virtual time either way")
+    r.add_argument("--live", nargs="?", type=port_number, const=DEFAULT_PORT, default=None, metavar="PORT",
+                   help=f"serve the run to Foxglove as it goes (WebSocket on 127.0.0.1:PORT, default {DEFAULT_PORT}; "
+                        "0: any free port): the recording's topics and /plot/* (needs the live extra)")
     r.add_argument("--hub", metavar="HOST:PORT", help="use a running hub instead of starting one")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     add_run_args(r)
     r.set_defaults(func=cmd_run)
+
+
+def _say_live(url: str) -> None:
+    print(f"live view: {url} (Foxglove: Open connection, Foxglove WebSocket; layout docs/foxglove-layout.json)",
+          file=sys.stderr, flush=True)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -66,8 +75,9 @@ def cmd_run(args: argparse.Namespace) -> int:
             values=values, seed=args.seed, report_dir=args.report, record=args.record,
             hub_address=hub, show_progress=not args.quiet, realtime=realtime_options(args),
             hardware=hardware if args.realtime else None, time_origin=args.time_origin,
+            live_port=args.live, on_live=_say_live,
         )
-    except (ParamError, ValueError) as exc:
+    except (ParamError, ValueError, RecordingError) as exc:
         return fail(str(exc))
     errors = {n: k for n, k in summary.get("frame_errors", {}).items() if k}
     if errors:

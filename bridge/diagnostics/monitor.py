@@ -208,11 +208,13 @@ def run_monitor(
     refresh_s: float = 0.5,
     title: str = "",
     clock: Callable[[], float] = time.monotonic,
+    tap: Callable[[can.Message], None] | None = None,
 ) -> int:
     """Receive from ``bus`` into ``state`` until ``duration_s`` (wall time) or ``max_frames``, or Ctrl-C.
 
     ``out`` defaults to sys.stdout. Interactive (default: ``out`` is a terminal): redraw in place every ``refresh_s``.
-    Otherwise print one snapshot at the end. Returns the number of frames received.
+    Otherwise print one snapshot at the end. ``tap`` gets every frame too (the live view).
+    Returns the number of frames received.
     """
     if out is None:
         out = sys.stdout
@@ -238,6 +240,8 @@ def run_monitor(
             msg = bus.recv(timeout=timeout)
             if msg is not None:
                 state.feed(msg)
+                if tap is not None:
+                    tap(msg)
                 n += 1
     except KeyboardInterrupt:
         pass

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,11 +40,15 @@ def run_experiment(
     realtime: Any = False,
     hardware: Any = None,
     time_origin: str = "wall",
+    live_port: int | None = None,
+    on_live: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     """Run an experiment end to end and return its summary.
 
     ``time_origin``: what the recording's log times count from (``record``; "wall" or "zero",
-    :class:`bridge.recording.recorder.RunRecorder`).
+    :class:`bridge.recording.recorder.RunRecorder`). ``live_port``: serve the run to Foxglove
+    on this port (0: any free one) as it goes, with or without ``record``; ``on_live(url)`` is
+    called once it serves, before the nodes start.
 
     ``realtime``: every node in its own process on the wall clock (True or a
     :class:`bridge.runtime.realtime.RealtimeOptions`, bridge/runtime/realtime.py);
@@ -62,12 +66,14 @@ def run_experiment(
     bar = _progress_bar(rig, name, show_progress)
     recorder = None
     stop_signals: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
-    if record is not None:
+    if record is not None or live_port is not None:
         from bridge.recording.mcap_io import terminate_as_interrupt
         from bridge.recording.recorder import RunRecorder
 
-        recorder = RunRecorder(record, rig, experiment=name, time_origin=time_origin)
+        recorder = RunRecorder(record, rig, experiment=name, time_origin=time_origin, live_port=live_port)
         stop_signals = terminate_as_interrupt()  # SIGTERM unwinds like Ctrl-C: the file gets closed
+        if recorder.live_url is not None and on_live is not None:
+            on_live(recorder.live_url)
     with stop_signals:
         try:
             out = run_rig(rig, transport, progress=bar.update_to if bar else None,
@@ -106,7 +112,10 @@ def run_experiment(
                 summary["realtime"] = realtime_summary(out.stats)
             if recorder is not None:
                 recorder.finish(out, summary)
-                summary["recording"] = str(record)
+                if record is not None:
+                    summary["recording"] = str(record)
+                if recorder.live_url is not None:
+                    summary["live"] = recorder.live_url
         except BaseException as exc:
             if recorder is not None:  # an interrupted or failed run: close the file validly
                 recorder.abort(f"{type(exc).__name__}: {exc}")

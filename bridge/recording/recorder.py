@@ -66,7 +66,7 @@ import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -89,6 +89,17 @@ from bridge.recording.format import (
     RecordingError,
     note_level,
 )
+from bridge.recording.live import (
+    BUS_LOAD_WINDOW_NS,
+    DEFLECTION_WIRE,
+    FORCE_WIRE,
+    PLOT_BUS_LOAD,
+    PLOT_DEFLECTION,
+    PLOT_FORCE,
+    LiveError,
+    LiveServer,
+    plot_schemas,
+)
 from bridge.recording.mcap_io import (
     CAN_FRAME_SCHEMA,
     EVENT_TOPIC_PREFIX,
@@ -96,16 +107,21 @@ from bridge.recording.mcap_io import (
     McapRecorder,
 )
 from bridge.rig.config import Rig
+from protocols.busload import frame_time_s
 from protocols.decode import FrameDecoder
 from protocols.errors import FrameError
 from protocols.frames import StreamCodec
-from protocols.wires import EventFrame, StreamWire
+from protocols.wires import EventFrame, Harness, StreamWire
 
 if TYPE_CHECKING:
     pass
 
 
 _B = {True: "true", False: "false"}
+#: Longest wall time a frame waits in RunRecorder before it goes to a live view's writer.
+LIVE_FLUSH_S = 0.1
+#: The live view's plot topic of each wire it plots.
+_PLOT_OF = {FORCE_WIRE: PLOT_FORCE, DEFLECTION_WIRE: PLOT_DEFLECTION}
 
 
 # --- writing --------------------------------------------------------------------------------
@@ -163,14 +179,18 @@ class _RunMcap(McapRecorder):
     start: a viewer shows the run when it happened).
     """
 
-    def __init__(self, *args: Any, origin_ns: int, horizon_ns: int, **kwargs: Any) -> None:
+    def __init__(self, *args: Any, origin_ns: int, horizon_ns: int, live: LiveServer | None = None,
+                 **kwargs: Any) -> None:
+        self.live = live  # every message written goes to its clients too (before super(): add_channel)
+        self._topic_of: dict[int, str] = {}
         super().__init__(*args, **kwargs)
         self.fast_chunks = _use_fast_chunks(self._writer)
         self.origin_ns = origin_ns
         self.horizon_ns = horizon_ns
         self.late = 0  # messages written at a later time than their own (see the class doc)
         self.max_lateness_ns = 0  # the most a message arrived behind the newest one
-        self._held: list[tuple[int, int, int, bytes]] = []  # heap of (virtual ns, arrival, channel, payload)
+        # heap of (virtual ns, arrival, MCAP channel id or a live-only topic, payload)
+        self._held: list[tuple[int, int, int | str, bytes]] = []
         self._arrivals = 0
         self._newest_ns = 0
         self._written_ns = 0
@@ -178,26 +198,47 @@ class _RunMcap(McapRecorder):
     def write_payload(self, cid: int, payload: bytes, log_time_ns: int) -> None:
         self._add(cid, payload, log_time_ns, log_time_ns)
 
+    def add_channel(self, topic: str, schema_name: str, json_schema: Mapping[str, Any], *,
+                    metadata: Mapping[str, str] | None = None) -> int:
+        cid = super().add_channel(topic, schema_name, json_schema, metadata=metadata)
+        self._topic_of[cid] = topic
+        if self.live is not None:
+            self.live.add_channel(topic, schema_name, json_schema, metadata)
+        return cid
+
+    def publish_live(self, topic: str, payload: bytes, t_ns: int) -> None:
+        """A live-only message (a plot topic), in log-time order with the others."""
+        self._hold(t_ns, topic, payload)
+
     def _add(self, cid: int, payload: bytes, log_time_ns: int, publish_time_ns: int) -> None:
         """Hold a message stamped ``log_time_ns`` (virtual); write what is now ``horizon_ns`` old."""
+        self._hold(log_time_ns, cid, payload)
+
+    def _hold(self, log_time_ns: int, key: int | str, payload: bytes) -> None:
         if log_time_ns > self._newest_ns:
             self._newest_ns = log_time_ns
         elif self._newest_ns - log_time_ns > self.max_lateness_ns:
             self.max_lateness_ns = self._newest_ns - log_time_ns
-        heapq.heappush(self._held, (log_time_ns, self._arrivals, cid, payload))
+        heapq.heappush(self._held, (log_time_ns, self._arrivals, key, payload))
         self._arrivals += 1
         due = self._newest_ns - self.horizon_ns
         held = self._held
         while held and held[0][0] <= due:
             self._write_held(*heapq.heappop(held))
 
-    def _write_held(self, t_ns: int, _arrival: int, cid: int, payload: bytes) -> None:
+    def _write_held(self, t_ns: int, _arrival: int, key: int | str, payload: bytes) -> None:
         if t_ns < self._written_ns:
             self.late += 1
             t_ns = self._written_ns
         self._written_ns = t_ns
         t = self.origin_ns + t_ns
-        super()._add(cid, payload, t, t)
+        if isinstance(key, str):  # live only
+            assert self.live is not None  # internal: publish_live is called only with a live view
+            self.live.publish(key, payload, t)
+            return
+        super()._add(key, payload, t, t)
+        if self.live is not None:
+            self.live.publish(self._topic_of[key], payload, t)
 
     def drain(self) -> None:
         """Write every message still held, in order (at the end of the run)."""
@@ -210,12 +251,19 @@ class _RunMcap(McapRecorder):
         cid = self.channel_id(topic)
         assert cid is not None  # internal: registered by the caller
         t = self.origin_ns + t_ns
-        super()._add(cid, orjson.dumps(payload), t, t)
+        data = orjson.dumps(payload)
+        super()._add(cid, data, t, t)
+        if self.live is not None:
+            self.live.publish(topic, data, t)
 
     def stop(self) -> None:
         if not self._stopped:
             self.drain()
-        super().stop()
+        try:
+            super().stop()
+        finally:
+            if self.live is not None:
+                self.live.stop()
 
     def channel_id(self, topic: str) -> int | None:
         return self._channels.get(topic)
@@ -265,8 +313,9 @@ class RunRecorder:
 
     Parameters
     ----------
-    path : output file (``.mcap``)
-    rig : the run's rig (parameters, harness)
+    path : output file (``.mcap``), or None for a live view alone (``live_port``)
+    rig : the run's rig (parameters, harness); or give ``harness`` alone (``hilbridge monitor``:
+        no rig metadata, no rig.toml)
     experiment : experiment name (``hilbridge run`` argument)
     block_s : decoded-signal block length in s of sample time (one message per wire per block)
     batch_frames : frames sent to the writer process at a time
@@ -278,6 +327,8 @@ class RunRecorder:
         metadata ``run`` has ``time_origin`` and ``time_origin_ns``.
     reorder_s : virtual time a message is held so the file goes forward in log time
         (:class:`_RunMcap`); more than the most any message arrives behind a newer one
+    live_port, live_host : also serve every message to Foxglove over its WebSocket protocol
+        (:mod:`bridge.recording.live`; port 0: any free one, :attr:`live_url` says which)
 
     Use: :meth:`on_frame` for every frame (one caller at a time), then :meth:`finish`
     with the run's output, or :meth:`abort` if the run failed.
@@ -299,10 +350,11 @@ class RunRecorder:
 
     def __init__(
         self,
-        path: str | os.PathLike[str],
-        rig: Rig,
+        path: str | os.PathLike[str] | None,
+        rig: Rig | None = None,
         *,
         experiment: str,
+        harness: Harness | None = None,
         block_s: float = 0.01,
         batch_frames: int = 2048,
         chunk_bytes: int = 256 * 1024,
@@ -312,7 +364,13 @@ class RunRecorder:
         writer: str = "auto",
         time_origin: str = "wall",
         reorder_s: float = 0.2,
+        live_port: int | None = None,
+        live_host: str = "127.0.0.1",
     ) -> None:
+        if rig is None and harness is None:
+            raise ValueError("RunRecorder needs the rig (or, for a live view of a bus, its harness)")
+        if path is None and live_port is None:
+            raise ValueError("RunRecorder needs a path, a live_port, or both")
         if time_origin not in TIME_ORIGINS:
             raise ValueError(f"time_origin must be one of {', '.join(TIME_ORIGINS)}, got {time_origin!r}")
         if not reorder_s >= 0:
@@ -326,26 +384,39 @@ class RunRecorder:
         if writer == "auto":  # use another core when there is one
             writer = "process" if (os.cpu_count() or 1) > 1 else "thread"
         self.writer = writer
-        self.path = Path(path).resolve()
+        self.path = Path(path).resolve() if path is not None else None
         self.rig = rig
+        self.live_url: str | None = None  # ws://host:port once the live view serves
         self.experiment = experiment
         self.timeout_s = timeout_s
         self.frames = 0  # frames handed to on_frame
         self.result: dict[str, Any] = {}  # the writer's counts, after finish()/abort()
-        self._batch_frames = batch_frames
+        # A live view gets frames within LIVE_FLUSH_S of wall time (and batches of at most 64),
+        # a file alone in big batches (cheaper per frame).
+        self._batch_frames = min(batch_frames, 64) if live_port is not None else batch_frames
+        self._flush_at: float | None = time.monotonic() + LIVE_FLUSH_S if live_port is not None else None
         self._buf: list[tuple[Any, ...]] = []  # (bus, id, flags…, dlc, is_rx, data) of each frame
         self._seq = 0  # number of the batch being filled
         self._closed = False
         try:
-            self.path.open("wb").close()  # fail here, clearly, if the file cannot be made
+            if self.path is not None:
+                self.path.open("wb").close()  # fail here, clearly, if the file cannot be made
         except OSError as exc:
             raise RecordingError(f"{path}: cannot create the recording: {exc.strerror or exc}") from exc
         self._link: _ProcessLink | _ThreadLink = _ProcessLink() if writer == "process" else _ThreadLink()
         origin_ns = time.time_ns() if time_origin == "wall" else 0
         opts = {"block_s": block_s, "chunk_bytes": chunk_bytes, "chunk_span_s": chunk_span_s,
                 "compression": compression, "time_origin": time_origin, "origin_ns": origin_ns,
-                "reorder_ns": round(reorder_s * 1e9)}
-        self._send(("open", str(self.path), rig, experiment, opts))
+                "reorder_ns": round(reorder_s * 1e9), "live_port": live_port, "live_host": live_host}
+        where = None if self.path is None else str(self.path)
+        self._send(("open", where, rig, rig.harness if rig is not None else harness, experiment, opts))
+        if live_port is not None:  # the writer answers with the port it serves on, or an error
+            reply, _ = self._link.reply(self.timeout_s)
+            if reply is None or reply[0] != "live":
+                self._link.close(5.0)
+                self._closed = True
+                raise RecordingError(f"live view: {reply[1] if reply else 'the recording writer did not start'}")
+            self.live_url = str(reply[1])
 
     @property
     def wait_s(self) -> float:
@@ -360,7 +431,9 @@ class RunRecorder:
                           msg.is_fd, msg.bitrate_switch, msg.error_state_indicator, msg.dlc, msg.is_rx,
                           bytes(msg.data)))
         self.frames += 1
-        if len(self._buf) >= self._batch_frames:
+        if len(self._buf) >= self._batch_frames or (self._flush_at is not None and time.monotonic() >= self._flush_at):
+            if self._flush_at is not None:
+                self._flush_at = time.monotonic() + LIVE_FLUSH_S
             # Batches carry a number: if Ctrl-C lands after the send and before the reset
             # below, abort() sends the same batch again and the writer skips it.
             self._send(("frames", self._seq, self._buf))
@@ -516,10 +589,10 @@ class _ThreadLink:
         try:
             opening = self._in.get()
             assert opening is not None and opening[0] == "open"  # internal: RunRecorder sends it first
-            _, path, rig, experiment, opts = opening
-            _Writer(path, rig, experiment, **opts).serve(self._in.get, self._out.put)
+            _, path, rig, harness, experiment, opts = opening
+            _Writer(path, rig, harness, experiment, **opts).serve(self._in.get, self._out.put)
         except BaseException as exc:  # reported to RunRecorder through the reply queue
-            self._out.put(("error", f"{type(exc).__name__}: {exc}"))
+            self._out.put(("error", _error_text(exc)))
 
     def send(self, message: tuple[Any, ...]) -> str | None:
         if not self._thread.is_alive():
@@ -556,6 +629,12 @@ class _ThreadLink:
         return "thread alive" if self._thread.is_alive() else "thread ended"
 
 
+def _error_text(exc: BaseException) -> str:
+    """What the writer reports of its error: the message alone for the ones a user can act on
+    (the live view's port, say), with the type for the unexpected."""
+    return str(exc) if isinstance(exc, LiveError) else f"{type(exc).__name__}: {exc}"
+
+
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
     """Hold SIGINT/SIGTERM (delivered when the block ends) so a pipe message is written whole."""
@@ -573,28 +652,43 @@ def _signals_held() -> Iterator[None]:
 class _Writer:
     """The recording process: decodes the frames it is sent and writes the MCAP file."""
 
-    def __init__(self, path: str, rig: Rig, experiment: str, *, block_s: float, chunk_bytes: int,
-                 chunk_span_s: float, compression: str, time_origin: str, origin_ns: int, reorder_ns: int) -> None:
-        self.path = path
-        self.harness = rig.harness
+    def __init__(self, path: str | None, rig: Rig | None, harness: Harness, experiment: str, *, block_s: float,
+                 chunk_bytes: int, chunk_span_s: float, compression: str, time_origin: str, origin_ns: int,
+                 reorder_ns: int, live_port: int | None, live_host: str) -> None:
+        self.path = path if path is not None else "the live view"
+        self.harness = harness
         self.frames = 0
         self.frames_by_bus: dict[str, int] = {}
         self.unknown_frames = 0  # IDs the harness does not have
         self.bad_frames = 0  # harness IDs whose data does not decode (wrong length, …)
         self.decode_errors: list[str] = []  # the first 1000 of those, named
         self._written_seq = -1  # last batch written
-        p = rig.params
-        meta = {
-            "run": {"format": RUN_FORMAT, "experiment": experiment, "seed": str(p["run.seed"]),
-                    "software": f"hilbridge {__version__}", "rig": rig.spec.name,
-                    "compensation": str(p.get("pmac.compensation", "")), "block_s": repr(block_s),
-                    "time_origin": time_origin, "time_origin_ns": str(origin_ns)},
-            "rig": {k: repr(v) if isinstance(v, float) else str(v) for k, v in sorted(p.as_dict().items())},
-        }
-        self._mcap = _RunMcap(path, metadata=meta, harness=self.harness, chunk_bytes=chunk_bytes,
-                              chunk_span_s=chunk_span_s, compression=compression, origin_ns=origin_ns,
-                              horizon_ns=reorder_ns)
-        self._mcap.add_attachment("rig.toml", rig.to_toml().encode(), "application/toml")
+        run_meta = {"format": RUN_FORMAT, "experiment": experiment, "software": f"hilbridge {__version__}",
+                    "block_s": repr(block_s), "time_origin": time_origin, "time_origin_ns": str(origin_ns)}
+        meta: dict[str, dict[str, str]] = {"run": run_meta}
+        if rig is not None:
+            p = rig.params
+            run_meta.update({"seed": str(p["run.seed"]), "rig": rig.spec.name,
+                             "compensation": str(p.get("pmac.compensation", ""))})
+            meta["rig"] = {k: repr(v) if isinstance(v, float) else str(v) for k, v in sorted(p.as_dict().items())}
+        # a live view alone: the same writer, its MCAP records go nowhere (uncompressed, to save the work)
+        target: str | IO[bytes] = path if path is not None else open(os.devnull, "wb")  # noqa: SIM115
+        live = LiveServer(live_port, live_host) if live_port is not None else None
+        self.live = live
+        self._mcap = _RunMcap(target, metadata=meta, harness=self.harness, chunk_bytes=chunk_bytes,
+                              chunk_span_s=chunk_span_s, compression=compression if path is not None else "none",
+                              origin_ns=origin_ns, horizon_ns=reorder_ns, live=live)
+        if rig is not None:
+            self._mcap.add_attachment("rig.toml", rig.to_toml().encode(), "application/toml")
+        self._plots = plot_schemas(self.harness) if live is not None else {}
+        for topic, schema in self._plots.items():
+            assert live is not None  # internal: plots only with a live view
+            live.add_channel(topic, schema["title"], schema)
+        # /plot/bus_load: seconds of bus time of the frames of each window, per window and bus
+        self._load: dict[int, dict[str, float]] = {}
+        self._frame_s: dict[tuple[Any, ...], float] = {}  # bus time of a frame, by its fields
+        self._load_window_ns = BUS_LOAD_WINDOW_NS
+        self._bus_specs = {b.name: b for b in self.harness.buses}
         self._decoder = FrameDecoder(self.harness)
         block_ns = round(block_s * 1e9)
         self._streams: dict[tuple[str, int], _Stream] = {}
@@ -671,6 +765,8 @@ class _Writer:
             else:
                 self.unknown_frames += 1
             last[bus] = t_ns
+            if self.live is not None:
+                self._count_load(bus, fr, t_ns)
             rk = fr[:10]
             raw = raw_keys.get(rk)
             if raw is None:
@@ -744,13 +840,49 @@ class _Writer:
             msg[key] = values[j]
         # orjson: the shortest round-trip repr of every float (as json/repr), ~50x faster on arrays
         self._mcap.write_payload(st.cid, orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY), first * st.period_ns)
+        topic = _PLOT_OF.get(st.wire.name)
+        if topic in self._plots:  # the last sample of each frame, one message each
+            last = slice(st.spf - 1, None, st.spf)
+            for j, i in enumerate(index[last].tolist()):
+                t_ns = i * st.period_ns
+                point = {"t_s": t_ns / 1e9, **{key: float(values[c][last][j]) for c, key in enumerate(st.keys)}}
+                self._mcap.publish_live(topic, orjson.dumps(point), t_ns)
         st.firsts = []
         st.datas = []
+
+    def _count_load(self, bus: str, fr: tuple[Any, ...], t_ns: int) -> None:
+        """Add a frame's time on its bus to its window of /plot/bus_load; publish the windows that
+        no frame can reach any more (half a reorder horizon behind)."""
+        spec = self._bus_specs.get(bus)
+        if spec is None:  # a frame of a channel the harness does not name
+            return
+        key = (bus, fr[2], fr[5], fr[6], len(fr[10]))  # bus, extended, FD, BRS, bytes
+        seconds = self._frame_s.get(key)
+        if seconds is None:
+            seconds = self._frame_s[key] = frame_time_s(len(fr[10]), fd=fr[5], extended=fr[2], brs=fr[6],
+                                                        bitrate=spec.bitrate, data_bitrate=spec.data_bitrate)
+        w = t_ns // self._load_window_ns
+        window = self._load.setdefault(w, dict.fromkeys(self._bus_specs, 0.0))
+        window[bus] += seconds
+        done = (t_ns - self._mcap.horizon_ns // 2) // self._load_window_ns
+        for old in [k for k in self._load if k < done]:
+            self._publish_load(old)
+
+    def _publish_load(self, w: int) -> None:
+        window_s = self._load_window_ns / 1e9
+        t_ns = w * self._load_window_ns
+        point = {"t_s": t_ns / 1e9, **{b: s / window_s for b, s in self._load.pop(w).items()}}
+        self._mcap.publish_live(PLOT_BUS_LOAD, orjson.dumps(point), t_ns)
+
+    def _flush_live(self) -> None:
+        for w in sorted(self._load):
+            self._publish_load(w)
 
     def _flush_blocks(self) -> None:
         for st in self._streams.values():
             if st.firsts:
                 self._emit_block(st)
+        self._flush_live()
 
     def _write_end(self, run: Mapping[str, Any], summary: Mapping[str, Any] | None) -> None:
         """Notes, logs, statistics, summary, result; ``run`` as RunRecorder.finish sends it."""
@@ -798,6 +930,8 @@ class _Writer:
 
     def serve(self, read: Callable[[], tuple[Any, ...] | None], reply: Callable[[tuple[Any, ...]], None]) -> None:
         """Write what ``read()`` yields until finish/abort, or until the pipe closes (then: interrupted)."""
+        if self.live is not None:  # RunRecorder waits for this before the run starts
+            reply(("live", self.live.url))
         try:
             while True:
                 message = read()
@@ -861,12 +995,12 @@ def _writer_main() -> int:
         opening = read()
         if opening is None or opening[0] != "open":
             return 2
-        _, path, rig, experiment, opts = opening
-        writer = _Writer(path, rig, experiment, **opts)
+        _, path, rig, harness, experiment, opts = opening
+        writer = _Writer(path, rig, harness, experiment, **opts)
         writer.serve(read, reply)
     except BaseException as exc:
         with contextlib.suppress(OSError):
-            reply(("error", f"{type(exc).__name__}: {exc}"))
+            reply(("error", _error_text(exc)))
         return 1
     return 0
 
