@@ -7,9 +7,18 @@ import sys
 import warnings
 from pathlib import Path
 
-from bridge.cli.common import add_param_args, add_run_args, fail, prepare_config, realtime_options
+from bridge.cli.common import (
+    add_param_args,
+    add_run_args,
+    fail,
+    port_number,
+    prepare_config,
+    realtime_options,
+)
 from bridge.experiments.registry import EXPERIMENTS, Compensation, Tuning
 from bridge.experiments.reports import ReportWarning
+from bridge.recording.format import TIME_ORIGINS, RecordingError
+from bridge.recording.live import DEFAULT_PORT
 from bridge.rig.config import parse_sets
 from bridge.runtime.results import EXIT_FAULT, RunError, json_text
 from bridge.transports.busmap import Transport
@@ -34,10 +43,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--summary", type=Path, help="write the summary JSON here (before any report)")
     r.add_argument("--report", type=Path, metavar="DIR", help="write the figures and report.md here")
     r.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every frame and signal to MCAP")
+    r.add_argument("--time-origin", choices=TIME_ORIGINS, default="wall",
+                   help="the recording's log times count from the wall clock at the start (wall, default: a viewer "
+                        "shows when the run happened) or from zero (log time = virtual time); messages keep the "
+                        "virtual time either way")
+    r.add_argument("--live", nargs="?", type=port_number, const=DEFAULT_PORT, default=None, metavar="PORT",
+                   help=f"serve the run to Foxglove as it goes (WebSocket on 127.0.0.1:PORT, default {DEFAULT_PORT}; "
+                        "0: any free port): the recording's topics and /plot/* (needs the live extra)")
     r.add_argument("--hub", metavar="HOST:PORT", help="use a running hub instead of starting one")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     add_run_args(r)
     r.set_defaults(func=cmd_run)
+
+
+def _say_live(url: str) -> None:
+    print(f"live view: {url} (Foxglove: Open connection, Foxglove WebSocket; layout docs/foxglove-layout.json)",
+          file=sys.stderr, flush=True)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -64,9 +85,10 @@ def cmd_run(args: argparse.Namespace) -> int:
                 transport=Transport(args.transport), duration_s=args.duration, config=args.config,
                 settings=sets, seed=args.seed, report_dir=args.report, summary_path=args.summary, record=args.record,
                 hub_address=hub, show_progress=not args.quiet, realtime=realtime_options(args),
-                hardware=hardware if args.realtime else None,
+                hardware=hardware if args.realtime else None, time_origin=args.time_origin,
+                live_port=args.live, on_live=_say_live,
             )
-    except (ParamError, ValueError) as exc:
+    except (ParamError, ValueError, RecordingError) as exc:
         return fail(str(exc))
     except RunError as exc:
         return fail(str(exc), code=1)

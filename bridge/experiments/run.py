@@ -10,7 +10,7 @@ from __future__ import annotations
 import contextlib
 import enum
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -77,6 +77,9 @@ def run_experiment(
     show_progress: bool = False,
     realtime: bool | RealtimeOptions = False,
     hardware: Hardware | None = None,
+    time_origin: str = "wall",
+    live_port: int | None = None,
+    on_live: Callable[[str], None] | None = None,
 ) -> ExperimentRun:
     """Run experiment ``name`` end to end; return its summary and logs.
 
@@ -90,7 +93,10 @@ def run_experiment(
     report); ``record``: an MCAP recording of every frame, signal and log; ``realtime``: every
     node in its own process on the wall clock (True or a
     :class:`~bridge.runtime.realtime.RealtimeOptions`); ``hardware``: which devices run on which
-    interfaces or are external (real time only).
+    interfaces or are external (real time only). ``time_origin``: what the recording's log times
+    count from ("wall" or "zero", :class:`bridge.recording.recorder.RunRecorder`); ``live_port``:
+    serve the run to Foxglove on this port (0: any free one) as it goes, with or without
+    ``record``; ``on_live(url)`` is called once it serves, before the nodes start.
 
     Raises ParamError for bad settings (one line naming the setting) and RunError for a run
     that failed (naming the node and what it said).
@@ -104,10 +110,15 @@ def run_experiment(
     recorder = None
     stop_signals: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
     record_path = Path(record) if record is not None else None
-    if record_path is not None:
-        record_path.parent.mkdir(parents=True, exist_ok=True)
-        recorder = RunRecorder(record_path, rig, experiment=exp.name)
+    if record_path is not None or live_port is not None:
+        if record_path is not None:
+            record_path.parent.mkdir(parents=True, exist_ok=True)
+        recorder = RunRecorder(record_path, rig, experiment=exp.name, time_origin=time_origin, live_port=live_port)
         stop_signals = terminate_as_interrupt()  # SIGTERM unwinds like Ctrl-C: the file gets closed
+        if recorder.live_url is not None and on_live is not None:
+            on_live(recorder.live_url)
+        if recorder.live_url is not None and on_live is not None:
+            on_live(recorder.live_url)
     with stop_signals:
         try:
             out = run_rig(rig, _transport(transport), progress=bar.update_to if bar else None,
@@ -125,7 +136,10 @@ def run_experiment(
             if realtime:
                 summary["realtime"] = realtime_summary(out.stats)
             if recorder is not None:
-                summary["recording"] = str(record_path)
+                if record_path is not None:
+                    summary["recording"] = str(record_path)
+                if recorder.live_url is not None:
+                    summary["live"] = recorder.live_url
                 recorder.finish(out, summary)
         except BaseException as exc:
             if recorder is not None:  # an interrupted or failed run: close the file validly
