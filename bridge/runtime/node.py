@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import logging
 import queue
+import select
 import time
 from collections import Counter
 from collections.abc import Callable, Mapping
@@ -105,6 +106,21 @@ class BusLink:
     def label(self) -> str:
         """The logical buses it carries, ``+``-joined (``control+sensor`` on one interface)."""
         return "+".join(sorted(self.names)) or "?"
+
+
+def link_fds(links: list[BusLink]) -> list[int] | None:
+    """The file descriptors of the links' buses, or None if one has none (python-can ``virtual``,
+    an adapter without one, a link that is down): then a loop cannot ``select`` on them all."""
+    fds: list[int] = []
+    for link in links:
+        try:
+            fd = int(link.bus.fileno())
+        except (NotImplementedError, AttributeError, OSError, ValueError):
+            return None
+        if fd < 0:
+            return None
+        fds.append(fd)
+    return fds
 
 
 class NodeRuntime(Inputs, Outputs):
@@ -529,16 +545,6 @@ class NodeRuntime(Inputs, Outputs):
         """
         self.device.advance(t_ns, self, self)
         self.t_done_ns = t_ns
-        batching = self._batching
-        for b in batching:
-            b.begin_batch()
-        try:
-            for o in self.outputs.values():
-                if o.pending_n >= o.samples_per_frame:  # else _flush has nothing to send
-                    self._flush(o)
-        finally:
-            for b in batching:
-                b.end_batch()
         if not self.device.finished:
             for o in self.outputs.values():
                 need = -(-t_ns // o.period_ns)  # samples with k*T < t_ns
@@ -548,9 +554,21 @@ class NodeRuntime(Inputs, Outputs):
                         f"{o.next_index + o.pending_n} samples, needs {need} "
                         "(a device must emit every sample with t < t_end)"
                     )
-        while self._next_hb_ns <= self.t_done_ns:
-            self._heartbeat(NodeState.RUNNING, self._next_hb_ns)
-            self._next_hb_ns += self._hb_period_ns
+        # everything one step produced leaves in one write per bus (hub clients): one wake-up
+        # of each receiver per step, not one per frame
+        batching = self._batching
+        for b in batching:
+            b.begin_batch()
+        try:
+            for o in self.outputs.values():
+                if o.pending_n >= o.samples_per_frame:  # else _flush has nothing to send
+                    self._flush(o)
+            while self._next_hb_ns <= self.t_done_ns:
+                self._heartbeat(NodeState.RUNNING, self._next_hb_ns)
+                self._next_hb_ns += self._hb_period_ns
+        finally:
+            for b in batching:
+                b.end_batch()
 
     def _heartbeat(self, state: NodeState, t_ns: int) -> None:
         name = f"heartbeat_{self.name}"
@@ -706,15 +724,25 @@ class NodeRuntime(Inputs, Outputs):
             self.boot_barrier(timeout_s=max(30.0, self.input_timeout_s))
         self.device.state = DeviceState.RUNNING
         self._last_progress = self.clock()
+        fds = link_fds(self.links)
         while not self.finished:
             if self.poll():
                 if progress is not None:
                     progress(self.t_done_ns)
                 continue
-            # Starved: block on the bus that carries what we wait for.
-            _, _, bus_name = self._horizon()
-            if self.drain(self._link_named(bus_name), timeout=0.005):
-                self._last_progress = self.clock()
+            # Starved: sleep until a frame arrives on any of our buses (select on their
+            # descriptors), or block on the bus that carries what we wait for.
+            if fds is not None:
+                try:
+                    readable = select.select(fds, [], [], 0.005)[0]
+                except (OSError, ValueError):  # a bus closed under us: its recv says why
+                    readable = fds
+                if readable:
+                    self._last_progress = self.clock()
+            else:
+                _, _, bus_name = self._horizon()
+                if self.drain(self._link_named(bus_name), timeout=0.005):
+                    self._last_progress = self.clock()
             self.check_timeout()
 
     def fault_report(self) -> list[dict[str, str]]:

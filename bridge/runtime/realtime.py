@@ -63,7 +63,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from bridge.runtime.node import BusLink, NodeError, NodeRuntime
+from bridge.runtime.node import BusLink, NodeError, NodeRuntime, link_fds
 from bridge.runtime.os_rt import set_timer_slack, warm_up
 from bridge.runtime.streams import ArrivalStamp, LatestValueStore, int_series
 from bridge.transports.reconnect import ReconnectingBus
@@ -316,22 +316,9 @@ class RealtimeRuntime(NodeRuntime):
         while clock() < deadline_ns:
             pass
 
-    def _fds(self) -> list[int] | None:
-        """The buses' file descriptors, or None if one has none (python-can virtual, a link down)."""
-        fds: list[int] = []
-        for link in self.links:
-            try:
-                fd = int(link.bus.fileno())
-            except (NotImplementedError, AttributeError, OSError, ValueError):
-                return None
-            if fd < 0:
-                return None
-            fds.append(fd)
-        return fds
-
     def _block(self, timeout_s: float) -> None:
         """Wait up to ``timeout_s`` for frames and read them (``select`` on the buses when possible)."""
-        fds = self._fds()
+        fds = link_fds(self.links)
         if fds is not None:
             try:
                 readable, _, _ = select.select(fds, [], [], timeout_s)

@@ -236,7 +236,9 @@ class HubBus(can.BusABC):
         while True:
             try:
                 chunk = sock.recv(_RECV_BYTES)
-            except (BlockingIOError, InterruptedError):
+            except (BlockingIOError, InterruptedError) as exc:
+                if timeout == 0 and isinstance(exc, BlockingIOError):
+                    return None, False  # a poll and nothing has arrived: no need to ask select too
                 wait = None if deadline is None else max(0.0, deadline - time.monotonic())
                 try:
                     readable, _, _ = select.select([sock], [], [], wait)
