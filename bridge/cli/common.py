@@ -78,8 +78,9 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--epoch-ns", default=None, metavar="N|-",
                    help="CLOCK_MONOTONIC ns of t = 0, shared by all nodes; '-': print 'ready', read 'epoch N' "
                         "from stdin (default: 100 ms after start)")
-    g.add_argument("--cycle-us", type=float, default=None, metavar="US",
-                   help="cycle period (default: the shortest frame period of the device's outputs)")
+    g.add_argument("--cycle-us", action="append", default=[], metavar="US|NODE=US",
+                   help="cycle period (default: the shortest frame period of the device's outputs); NODE=US for "
+                        "one of several co-located devices, repeatable")
     g.add_argument("--spin-us", type=float, default=None, metavar="US",
                    help="spin on the clock this long before each deadline instead of sleeping (default 50)")
     g.add_argument("--heartbeat-misses", type=int, default=None, metavar="N",
@@ -87,8 +88,14 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
     g.add_argument("--max-duration", type=float, default=None, metavar="S",
                    help="stop after this much (simulated = wall) time")
     g.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="run under SCHED_FIFO at priority N (1..99; root or CAP_SYS_NICE): preempts ordinary "
-                        "processes, for a punctual loop on a busy host")
+                   help="run under SCHED_FIFO at priority N (1..99; root or CAP_SYS_NICE), or fail: preempts ordinary "
+                        "processes, for a punctual loop on a busy host (default: the device's priority where "
+                        "permitted, see --ordinary-scheduling)")
+    g.add_argument("--cpus", default=None, metavar="LIST",
+                   help="run on these CPUs only (sched_setaffinity), e.g. 1 or 0,1 (default: all)")
+    g.add_argument("--ordinary-scheduling", action="store_true",
+                   help="no SCHED_FIFO and no mlockall (by default a real-time node takes both where permitted "
+                        "and says which took effect)")
     g.add_argument("--hardware", type=Path, default=None, metavar="FILE",
                    help="take this device's buses from the [hardware] table of FILE")
     g.add_argument("--faults", default=None, metavar="SPEC",
@@ -110,7 +117,16 @@ def add_run_args(r: argparse.ArgumentParser) -> None:
     g.add_argument("--faults", action="append", default=[], metavar="NODE=SPEC",
                    help="inject seeded faults into what NODE sends, e.g. machine=drop=0.001,seed=1, repeatable")
     g.add_argument("--rt-priority", action="append", default=[], metavar="NODE=N",
-                   help="run NODE under SCHED_FIFO at priority N (1..99; root), repeatable")
+                   help="run NODE (or hub) under SCHED_FIFO at priority N (1..99; root), repeatable (default: "
+                        "pmac 50, daq 45, machine 40, hub 60 where permitted)")
+    g.add_argument("--cpus", action="append", default=[], metavar="NODE=LIST",
+                   help="run NODE (or hub) on these CPUs only, e.g. machine=1 or pmac=0,1, repeatable")
+    g.add_argument("--ordinary-scheduling", action="store_true",
+                   help="no SCHED_FIFO and no mlockall for the nodes and the hub")
+    g.add_argument("--external", action="append", default=[], metavar="DEVICE",
+                   help="a real (or otherwise started) device plays DEVICE: it is not started, and the other "
+                        "devices run co-located in one process, only their wires to DEVICE on the interface "
+                        "(like [hardware] DEVICE = \"external\"), repeatable")
 
 
 def realtime_options(args: argparse.Namespace) -> Any:
@@ -118,8 +134,8 @@ def realtime_options(args: argparse.Namespace) -> Any:
     from bridge.transports.faults import FaultSpec
 
     if not args.realtime:
-        for opt in ("cycle_us", "faults", "rt_priority"):
-            if getattr(args, opt):
+        for opt in ("cycle_us", "faults", "rt_priority", "cpus", "external", "ordinary_scheduling"):
+            if getattr(args, opt, None):
                 raise ParamError(f"--{opt.replace('_', '-')} needs --realtime")
         return False
     from bridge.runtime.realtime import RealtimeOptions
@@ -146,8 +162,14 @@ def realtime_options(args: argparse.Namespace) -> Any:
         if not sep or not value.isdigit() or not 1 <= int(value) <= 99:
             raise ParamError(f"--rt-priority expects NODE=N with N in 1..99, got {item!r}")
         prio[node] = int(value)
+    cpus: dict[str, str] = {}
+    for item in args.cpus:
+        node, sep, value = item.partition("=")
+        if not sep or not value or not all(c.strip().isdigit() for c in value.split(",")):
+            raise ParamError(f"--cpus expects NODE=LIST of CPU numbers, e.g. machine=1 or pmac=0,1, got {item!r}")
+        cpus[node] = value
     return RealtimeOptions(heartbeat_misses=args.heartbeat_misses, spin_us=args.spin_us, cycle_us=cycles,
-                           faults=faults, rt_priority=prio)
+                           faults=faults, rt_priority=prio, cpus=cpus, ordinary=args.ordinary_scheduling)
 
 
 _TMP: list[str] = []

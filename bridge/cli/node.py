@@ -18,7 +18,8 @@ from firmware_sim.base import ParamError
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("node", help="run one device alone on a bus (its own process, or against real hardware)")
-    p.add_argument("device", help="node name: pmac, daq, machine (or feed_drive for the feed-drive rig)")
+    p.add_argument("device", help="node name: pmac, daq, machine (or feed_drive for the feed-drive rig); with "
+                                  "--realtime a comma list runs those devices co-located in this process")
     can.cli.add_bus_arguments(p)
     p.add_argument("--bus", action="append", default=[], metavar="NAME=CHANNEL",
                    help="put harness bus NAME on CHANNEL (default: all buses on --channel)")
@@ -65,8 +66,11 @@ def cmd_node(args: argparse.Namespace) -> int:
         rig = experiment_rig(args.experiment, config=config, values=values)
     except (ParamError, ValueError) as exc:
         return fail(str(exc))
-    if args.device not in rig.spec.devices:
-        return fail(f"no device {args.device!r} in this rig (devices: {', '.join(rig.spec.devices)})")
+    if "," in args.device and not args.realtime:
+        return fail(f"{args.device!r}: several devices in one process (co-located) run in real time: add --realtime")
+    for device in args.device.split(","):
+        if device not in rig.spec.devices:
+            return fail(f"no device {device!r} in this rig (devices: {', '.join(rig.spec.devices)})")
     if args.realtime:
         from bridge.rig.node_process import run_realtime_node
 

@@ -50,6 +50,8 @@ def cmd_run(args: argparse.Namespace) -> int:
         from bridge.cli.common import prepare_config, realtime_options
 
         config, hardware = prepare_config(args.config)  # a [hardware] table is for real time
+        realtime = realtime_options(args)  # refuses real-time options without --realtime
+        hardware = hardware.with_external(list(args.external))
         if hardware.devices and not args.realtime:
             return fail(f"{args.config} maps devices to interfaces ([hardware]): that needs --realtime")
         if args.realtime and Transport(args.transport) is Transport.VIRTUAL:
@@ -59,7 +61,7 @@ def cmd_run(args: argparse.Namespace) -> int:
             args.experiment, compensation=args.compensation, tuning=args.tuning, tool=args.tool,
             transport=Transport(args.transport), duration_s=args.duration, config=config,
             values=values, seed=args.seed, report_dir=args.report, record=args.record,
-            hub_address=hub, show_progress=not args.quiet, realtime=realtime_options(args),
+            hub_address=hub, show_progress=not args.quiet, realtime=realtime,
             hardware=hardware if args.realtime else None,
         )
     except (ParamError, ValueError) as exc:

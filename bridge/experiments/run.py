@@ -99,6 +99,8 @@ def run_experiment(
                 from bridge.runtime.realtime import realtime_summary
 
                 summary["realtime"] = realtime_summary(out.stats)
+                if "hub_os" in out.info:
+                    summary["realtime"]["hub"] = {"os": out.info["hub_os"]}
             if recorder is not None:
                 recorder.finish(out, summary)
                 summary["recording"] = str(record)

@@ -113,6 +113,17 @@ class Hardware:
     def external(self) -> list[str]:
         return sorted(n for n, d in self.devices.items() if d.role is Role.EXTERNAL)
 
+    def with_external(self, devices: list[str]) -> Hardware:
+        """This table with ``devices`` played by external devices too (``hilbridge run --external``)."""
+        out = dict(self.devices)
+        for name in devices:
+            d = out.get(name)
+            if d is not None and d.role is Role.INTERFACE:
+                raise ParamError(f"--external {name}: {self._where()} gives {name!r} interfaces of its own; "
+                                 "it cannot be external as well")
+            out[name] = DeviceHardware(name, Role.EXTERNAL)
+        return Hardware(out, self.source)
+
     def check(self, harness: Harness, devices: list[str]) -> None:
         """Refuse devices the rig does not have and interface tables that miss a bus."""
         for name in self.devices:

@@ -89,10 +89,41 @@ def run_rig(
     hub = HubServer(host="127.0.0.1", port=0)
     port = hub.start()
     try:
-        return _run_processes(rig, hub_map(rig.harness, "127.0.0.1", port), transport, progress, workdir,
-                              on_frame, **rt)
+        hub_os = _hub_realtime(hub, realtime) if realtime else None
+        out = _run_processes(rig, hub_map(rig.harness, "127.0.0.1", port), transport, progress, workdir,
+                             on_frame, **rt)
+        if hub_os is not None:
+            out.info["hub_os"] = hub_os
+        return out
     finally:
         hub.stop()
+
+
+def _hub_realtime(hub: Any, realtime: Any) -> dict[str, Any]:
+    """SCHED_FIFO and affinity for the hub's thread in a real-time run (where permitted); what took effect."""
+    from bridge.runtime.node import NodeError
+    from bridge.runtime.os_rt import DEFAULT_PRIORITIES, set_rt_priority
+
+    opts = None if isinstance(realtime, bool) else realtime
+    tid = hub.thread_id
+    out: dict[str, Any] = {"sched_fifo_priority": None, "cpus": None, "refused": {}}
+    if tid is None or (opts is not None and opts.ordinary):
+        return out
+    prio = (opts.rt_priority.get("hub") if opts is not None else None) or DEFAULT_PRIORITIES["hub"]
+    try:
+        set_rt_priority(prio, tid)
+        out["sched_fifo_priority"] = prio
+    except NodeError as exc:
+        out["refused"]["sched_fifo"] = str(exc)
+    cpus = opts.cpus.get("hub") if opts is not None else None
+    if cpus and hasattr(os, "sched_setaffinity"):
+        try:
+            os.sched_setaffinity(tid, {int(c) for c in cpus.split(",")})
+        except OSError as exc:
+            out["refused"]["affinity"] = str(exc)
+    if hasattr(os, "sched_getaffinity"):
+        out["cpus"] = sorted(os.sched_getaffinity(tid))
+    return out
 
 
 def _run_in_process(rig: Rig, progress: Callable[[float], None] | None,
@@ -185,14 +216,16 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             listener.start()
         from bridge.rig.hardware import Role
 
-        nodes = [n for n in rig.spec.devices if hardware is None or hardware.role(n) is not Role.EXTERNAL]
+        groups = process_groups(rig, hardware, bool(realtime))
+        nodes = [d for g in groups for d in g]
         if not nodes:
             raise RunError("every device is external: there is no node to start")
-        leader = nodes[0]
+        leader = ",".join(groups[0])
         experiment = rig.experiment or None
-        for node in nodes:
-            stderr_files[node] = (wd / f"{node}.stderr").open("w+")
-            hw_file = hardware.source if hardware is not None and hardware.role(node) is Role.INTERFACE else None
+        for group in groups:
+            node = ",".join(group)
+            stderr_files[node] = (wd / f"{'+'.join(group)}.stderr").open("w+")
+            hw_file = hardware.source if hardware is not None and hardware.role(group[0]) is Role.INTERFACE else None
             procs[node] = subprocess.Popen(
                 node_command(node, busmap, config, wd, progress=node == leader, realtime=realtime,
                              hardware_file=hw_file, experiment=experiment),
@@ -239,6 +272,26 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             f.close()
         if tmp is not None:
             tmp.cleanup()
+
+
+def process_groups(rig: Rig, hardware: Any, realtime: bool) -> list[list[str]]:
+    """The devices each node process runs: one each, except in real time with an external device.
+
+    Then the emulated devices (those on the run's transport) share one process, co-located on
+    in-process buses (:mod:`bridge.runtime.colocated`); devices on their own [hardware]
+    interfaces keep a process each; external devices are not started.
+    """
+    from bridge.rig.hardware import Role
+
+    def role(n: str) -> Role:
+        return Role.EMULATED if hardware is None else hardware.role(n)
+
+    devices = [n for n in rig.spec.devices if role(n) is not Role.EXTERNAL]
+    external = [n for n in rig.spec.devices if role(n) is Role.EXTERNAL]
+    emulated = [n for n in devices if role(n) is Role.EMULATED]
+    if not (realtime and external and len(emulated) > 1):
+        return [[n] for n in devices]
+    return [emulated] + [[n] for n in devices if n not in emulated]
 
 
 def _follow_progress(proc: subprocess.Popen[str], progress: Callable[[float], None] | None) -> None:

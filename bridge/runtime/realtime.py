@@ -49,7 +49,6 @@ the link is back.
 
 from __future__ import annotations
 
-import gc
 import logging
 import select
 import time
@@ -64,7 +63,14 @@ import numpy as np
 import numpy.typing as npt
 
 from bridge.runtime.node import BusLink, NodeError, NodeRuntime, link_fds
-from bridge.runtime.os_rt import set_timer_slack, warm_up
+from bridge.runtime.os_rt import (
+    RtSetup,
+    collect_young,
+    quiet_gc,
+    restore_gc,
+    set_timer_slack,
+    warm_up,
+)
 from bridge.runtime.streams import ArrivalStamp, LatestValueStore, int_series
 from bridge.transports.reconnect import ReconnectingBus
 from firmware_sim.base import Device, DeviceState
@@ -213,6 +219,8 @@ class RealtimeRuntime(NodeRuntime):
         self._fault_cycle_done = False
         self.loop_cpu_s = 0.0
         self.loop_wall_s = 0.0
+        #: What the process got of Linux's real-time facilities (set by the node process), reported.
+        self.os_setup: RtSetup | None = None
         self._cycle_batching = [x.bus for x in self.links if isinstance(x.bus, ReconnectingBus)
                                 or (hasattr(x.bus, "begin_batch") and hasattr(x.bus, "end_batch"))]
 
@@ -415,7 +423,8 @@ class RealtimeRuntime(NodeRuntime):
             self._fault_cycle_done = True  # one more cycle: the outputs of the fault state go out
             self.advance_to(max(t_target, self.t_done_ns + 1))
 
-    def _should_stop(self) -> bool:
+    def should_stop(self) -> bool:
+        """True (and ``stop_reason`` set) once the device finished, its inputs ended or the duration is up."""
         if self.device.finished:
             self.stop_reason = f"device {self.device.state.value}"
             return True
@@ -431,6 +440,61 @@ class RealtimeRuntime(NodeRuntime):
             return True
         return False
 
+    # -- the loop, in parts (a scheduler of several nodes calls them: bridge.runtime.colocated) --
+    def start(self, now_ns: int) -> None:
+        """The loop begins (at or after the epoch): the device runs from here."""
+        assert self.epoch_ns is not None  # internal: set before the loop starts
+        self._cpu0, self._wall0 = time.process_time(), now_ns
+        self.late_start_ns = max(0, now_ns - self.epoch_ns)
+        if self.late_start_ns > self.cycle_ns:
+            self.note(0, f"started {self.late_start_ns / 1e6:.1f} ms after the epoch: catching up")
+        self.device.state = DeviceState.RUNNING
+        self._k = 0
+        self._prev_wake: int | None = None
+
+    @property
+    def next_deadline_ns(self) -> int:
+        """``CLOCK_MONOTONIC`` ns of the next cycle's deadline."""
+        assert self.epoch_ns is not None  # internal: set before the loop starts
+        return self.epoch_ns + self._k * self.cycle_ns
+
+    def cycle(self, wake_ns: int) -> None:
+        """One cycle, woken at ``wake_ns`` (at or after :attr:`next_deadline_ns`): read what arrived,
+        check links and heartbeats, apply due events, advance the device to the cycle's time, send.
+
+        Deadlines already passed are skipped (counted), not worked off one by one.
+        """
+        epoch, cycle, k = self.epoch_ns, self.cycle_ns, self._k
+        assert epoch is not None  # internal: set before the loop starts
+        clock = self._clock_ns
+        self._jitter.append(wake_ns - (epoch + k * cycle))
+        if self._prev_wake is not None:
+            self._period.append(wake_ns - self._prev_wake)
+        self._prev_wake = wake_ns
+        k_now = max(k, (wake_ns - epoch) // cycle)
+        self.skipped_deadlines += k_now - k
+        self._drain_all()
+        self._check_links(wake_ns)
+        self._begin_batch()
+        try:
+            self._check_heartbeats(wake_ns)
+            self._step(k_now * cycle + 1)
+        finally:
+            self._end_batch()
+        done = clock()
+        self._work.append(done - wake_ns)
+        if done > epoch + (k_now + 1) * cycle:
+            self.overruns += 1
+        self.cycles += 1
+        self._k = k_now + 1
+
+    def stop(self, now_ns: int, *, finish: bool = True) -> None:
+        """The loop ended: loop CPU and wall time taken; with ``finish`` the final frames and heartbeat sent."""
+        self.loop_cpu_s = time.process_time() - self._cpu0
+        self.loop_wall_s = (now_ns - self._wall0) / 1e9
+        if finish:
+            self.finish()
+
     def run(self, progress: Callable[[int], None] | None = None, *, barrier: bool = False) -> None:
         """Run the device in real time until it finishes, its inputs end, or the duration is up."""
         if barrier:
@@ -440,51 +504,25 @@ class RealtimeRuntime(NodeRuntime):
         if self.epoch_ns is None:
             warm_up(self.device)
             self.epoch_ns = clock() + 100_000_000
-        epoch, cycle = self.epoch_ns, self.cycle_ns
-        gc.collect()
-        gc.freeze()  # keep the collector's full passes off the start-up objects
-        self._wait_until(epoch)
-        cpu0, wall0 = time.process_time(), clock()
-        self.late_start_ns = max(0, clock() - epoch)
-        if self.late_start_ns > cycle:
-            self.note(0, f"started {self.late_start_ns / 1e6:.1f} ms after the epoch: catching up")
-        self.device.state = DeviceState.RUNNING
-        k = 0
-        prev_wake: int | None = None
+        gc_mode = quiet_gc()
+        if self.os_setup is not None:
+            self.os_setup.gc = gc_mode
+        self._wait_until(self.epoch_ns)
+        self.start(clock())
+        ended = False
         try:
             while True:
-                deadline = epoch + k * cycle
-                self._wait_until(deadline)
-                wake = clock()
-                self._jitter.append(wake - deadline)
-                if prev_wake is not None:
-                    self._period.append(wake - prev_wake)
-                prev_wake = wake
-                k_now = max(k, (wake - epoch) // cycle)
-                self.skipped_deadlines += k_now - k
-                self._drain_all()
-                self._check_links(wake)
-                self._begin_batch()
-                try:
-                    self._check_heartbeats(wake)
-                    self._step(k_now * cycle + 1)
-                finally:
-                    self._end_batch()
-                done = clock()
-                self._work.append(done - wake)
-                if done > epoch + (k_now + 1) * cycle:
-                    self.overruns += 1
-                self.cycles += 1
+                self._wait_until(self.next_deadline_ns)
+                self.cycle(clock())
+                collect_young()  # in the slack after the cycle's work, never a full pass
                 if progress is not None:
                     progress(self.t_done_ns)
-                if self._should_stop():
+                if self.should_stop():
                     break
-                k = k_now + 1
+            ended = True
         finally:
-            gc.unfreeze()
-            self.loop_cpu_s = time.process_time() - cpu0
-            self.loop_wall_s = (clock() - wall0) / 1e9
-        self.finish()
+            restore_gc()
+            self.stop(clock(), finish=ended)
 
     # -- results --------------------------------------------------------------------------
     def realtime_stats(self) -> dict[str, Any]:
@@ -527,6 +565,7 @@ class RealtimeRuntime(NodeRuntime):
             "faults_sent": list(self.faults_sent),
             "outages": list(self.outages),
             "stop_reason": self.stop_reason,
+            "os": None if self.os_setup is None else self.os_setup.as_dict(),
         }
 
     def fault_report(self) -> list[dict[str, str]]:
@@ -576,7 +615,9 @@ def realtime_summary(stats: Mapping[str, Mapping[str, Any]]) -> dict[str, Any]:
 class RealtimeOptions:
     """Real-time settings the orchestrator passes to every node (``hilbridge node`` options).
 
-    ``cycle_us`` and ``faults`` are per node name; None/empty keeps the node's default.
+    ``cycle_us``, ``faults``, ``rt_priority`` and ``cpus`` are per node name (``hub`` for the
+    hub's priority and CPUs); None/empty keeps the default. ``ordinary``: no SCHED_FIFO and no
+    mlockall anywhere (by default each process takes them where permitted).
     """
 
     heartbeat_misses: int | None = None
@@ -585,19 +626,33 @@ class RealtimeOptions:
     faults: Mapping[str, str] = field(default_factory=dict)
     max_duration_s: float | None = None
     rt_priority: Mapping[str, int] = field(default_factory=dict)
+    cpus: Mapping[str, str] = field(default_factory=dict)
+    ordinary: bool = False
 
     def node_args(self, node: str) -> list[str]:
+        """The options of ``hilbridge node NODE`` (``NODE`` may be ``a,b``: devices co-located in one process)."""
+        members = node.split(",")
         args: list[str] = []
         if self.heartbeat_misses is not None:
             args += ["--heartbeat-misses", str(self.heartbeat_misses)]
         if self.spin_us is not None:
             args += ["--spin-us", repr(float(self.spin_us))]
-        if node in self.cycle_us:
-            args += ["--cycle-us", repr(float(self.cycle_us[node]))]
+        for m in members:
+            if m in self.cycle_us:
+                us = repr(float(self.cycle_us[m]))
+                args += ["--cycle-us", us if len(members) == 1 else f"{m}={us}"]
         if self.faults.get(node):
             args += ["--faults", self.faults[node]]
         if self.max_duration_s is not None:
             args += ["--max-duration", repr(float(self.max_duration_s))]
+        prio = [self.rt_priority[m] for m in members if m in self.rt_priority]
         if node in self.rt_priority:
-            args += ["--rt-priority", str(int(self.rt_priority[node]))]
+            prio.append(self.rt_priority[node])
+        if prio:
+            args += ["--rt-priority", str(int(max(prio)))]
+        cpus = self.cpus.get(node) or next((self.cpus[m] for m in members if m in self.cpus), None)
+        if cpus:
+            args += ["--cpus", cpus]
+        if self.ordinary:
+            args.append("--ordinary-scheduling")
         return args

@@ -37,6 +37,8 @@ class RunOutput:
     wall_time_s: float
     sim_time_s: float
     frames: dict[str, int] = field(default_factory=dict)
+    #: About the run rather than a node (e.g. ``hub_os``: what the hub got of SCHED_FIFO in real time).
+    info: dict[str, Any] = field(default_factory=dict)
 
     def faults(self) -> list[str]:
         """Every fault the run ended in, in words (empty if none): see :func:`run_faults`."""

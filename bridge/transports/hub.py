@@ -628,6 +628,12 @@ class HubServer:
         with self._cond:
             self._cond.notify_all()
 
+    @property
+    def thread_id(self) -> int | None:
+        """The OS thread id of the event loop started by :meth:`start` (None before, or in the
+        foreground): what a real-time run gives SCHED_FIFO and CPU affinity."""
+        return None if self._thread is None else self._thread.native_id
+
     # -- running -----------------------------------------------------------------------
     async def _open(self) -> None:
         self._loop = asyncio.get_running_loop()

@@ -1,0 +1,293 @@
+"""Co-located real time: several emulated devices in one process, only the wires to the others on a real interface.
+
+When a real (or otherwise external) device takes a place in the rig, the emulated rest must
+keep its pace. Across processes every frame between two emulated devices costs a write, a
+hub and a wake-up; in one process it costs an append. So the emulated devices of a run with
+an external device share one process (``hilbridge node pmac,machine --realtime``):
+
+* every logical harness bus has an in-process :class:`LocalFabric` bus: a frame one member
+  sends is appended to every other member's :class:`LocalPort` on that bus (no copy, no
+  system call), stamped with the wall clock of the moment it was sent;
+* a frame whose ID a device *outside* the group consumes also goes out on the **uplink**,
+  the real interface of that bus (hub, socketcan, slcan, any python-can interface); frames
+  arriving on an uplink are handed to every member on that bus (:meth:`LocalFabric.pump`);
+* one loop (:class:`RealtimeGroup`) sleeps until the earliest member deadline, reads the
+  uplinks once, then runs every member whose deadline has come, in data-flow order, so a
+  member sees in the same wake-up what the one before it just produced. Uplink frames of one
+  wake-up leave in one write per interface.
+
+Each member is an ordinary :class:`~bridge.runtime.realtime.RealtimeRuntime` (its own cycle,
+latest-value inputs, heartbeat watch, statistics); the group adds only the scheduling and
+the fabric. Members' mutual link latency is that of memory (the harness's modelled latency
+is still what each device reads at).
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import can
+
+from bridge.runtime.node import NodeError
+from bridge.runtime.os_rt import (
+    RtSetup,
+    collect_young,
+    quiet_gc,
+    restore_gc,
+    set_timer_slack,
+    warm_up,
+)
+from bridge.runtime.realtime import DEFAULT_SPIN_NS, RealtimeRuntime
+from bridge.runtime.schedulers import dataflow_order
+from protocols.wires import Harness
+
+#: Frames a member's port holds between two of its cycles before it drops the oldest (counted):
+#: a member reads its ports every cycle, so this is only reached by a member that stopped.
+PORT_FRAMES = 65536
+
+
+class LocalPort(can.BusABC):
+    """One member's end of one logical bus of a :class:`LocalFabric` (a python-can bus to the runtime).
+
+    ``send`` goes to the fabric; ``recv`` returns the frames the others sent, oldest first.
+    It has no file descriptor: the group's loop, not ``select``, decides when to read.
+    """
+
+    def __init__(self, fabric: LocalFabric, bus_name: str, owner: str) -> None:
+        self._fabric = fabric
+        self.bus_name = bus_name
+        self.owner = owner
+        self.queue: deque[can.Message] = deque(maxlen=PORT_FRAMES)
+        self.open = True
+        self.overflowed = 0
+        self.channel_info = f"in-process bus {bus_name} ({owner} co-located)"
+        super().__init__(channel=bus_name)
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        self._fabric.publish(self, msg)
+
+    def _recv_internal(self, timeout: float | None) -> tuple[can.Message | None, bool]:
+        q = self.queue
+        return (q.popleft() if q else None), True
+
+    def recv(self, timeout: float | None = None) -> can.Message | None:
+        q = self.queue
+        return q.popleft() if q else None
+
+    def deliver(self, msg: can.Message) -> None:
+        if self.open:
+            if len(self.queue) == PORT_FRAMES:
+                self.overflowed += 1
+            self.queue.append(msg)
+
+    def shutdown(self) -> None:
+        self.open = False
+        self.queue.clear()
+        super().shutdown()
+
+
+class LocalFabric:
+    """The in-process buses of a group of co-located devices, and their uplinks to the rest of the rig.
+
+    Parameters
+    ----------
+    harness : the rig's wiring
+    members : the devices in this process
+    uplinks : logical bus name -> the real interface it continues on (only the buses that
+        devices outside the group use; several names may share one interface object)
+    """
+
+    def __init__(self, harness: Harness, members: Sequence[str], uplinks: Mapping[str, can.BusABC]) -> None:
+        self.harness = harness
+        self.members = list(members)
+        self.uplinks = dict(uplinks)
+        self.ports: dict[str, list[LocalPort]] = {}
+        # frame IDs a member sends that someone outside the group consumes, per logical bus
+        self.crossing: dict[str, set[int]] = {}
+        for b in harness.buses:
+            out: set[int] = set()
+            for item in harness.on_bus(b.name):
+                if item.producer in self.members and any(c not in self.members for c in item.consumers):
+                    out.add(item.can_id)
+            self.crossing[b.name] = out
+        missing = sorted(b for b, ids in self.crossing.items() if ids and b not in self.uplinks)
+        if missing:
+            raise NodeError(f"co-located {', '.join(self.members)}: bus {missing[0]!r} carries frames to a device "
+                            "outside the group but has no interface (uplink)")
+        # each physical uplink once, with the logical bus of each frame ID it may bring
+        self._physical: list[tuple[can.BusABC, dict[int, str], str]] = []
+        for name, bus in self.uplinks.items():
+            entry = next((e for e in self._physical if e[0] is bus), None)
+            if entry is None:
+                entry = (bus, {}, name)
+                self._physical.append(entry)
+            for item in harness.on_bus(name):
+                entry[1][item.can_id] = name
+        self.frames_up = 0
+        self.frames_down = 0
+        self._batching = [b for b, _, _ in self._physical if hasattr(b, "begin_batch") and hasattr(b, "end_batch")]
+
+    def port(self, bus_name: str, owner: str) -> LocalPort:
+        """A new member's end of ``bus_name``."""
+        p = LocalPort(self, bus_name, owner)
+        self.ports.setdefault(bus_name, []).append(p)
+        return p
+
+    def buses_for(self, member: str) -> dict[str, can.BusABC]:
+        """Logical bus name -> port, for every bus ``member`` uses (what its runtime is given)."""
+        return {b: self.port(b, member) for b in self.harness.buses_of(member)}
+
+    def publish(self, sender: LocalPort, msg: can.Message) -> None:
+        """``sender``'s frame: to every other member on its bus now, and up if it leaves the group."""
+        msg.timestamp = time.time()  # "on the bus" now: the arrival stamp every receiver measures from
+        for p in self.ports.get(sender.bus_name, ()):
+            if p is not sender:
+                p.deliver(msg)
+        if msg.arbitration_id in self.crossing.get(sender.bus_name, ()):
+            self.uplinks[sender.bus_name].send(msg)
+            self.frames_up += 1
+
+    def pump(self) -> int:
+        """Hand every frame waiting on the uplinks to the members on its bus; the count."""
+        got = 0
+        for bus, logical, default in self._physical:
+            try:
+                msg = bus.recv(0.0)
+                while msg is not None:
+                    got += 1
+                    for p in self.ports.get(logical.get(msg.arbitration_id, default), ()):
+                        p.deliver(msg)
+                    msg = bus.recv(0.0)
+            except can.CanError as exc:
+                raise NodeError(f"co-located {', '.join(self.members)}: uplink {bus.channel_info} failed: {exc}") from exc
+        self.frames_down += got
+        return got
+
+    def begin_batch(self) -> None:
+        for b in self._batching:
+            b.begin_batch()
+
+    def end_batch(self) -> None:
+        for b in self._batching:
+            try:
+                b.end_batch()
+            except can.CanError as exc:
+                raise NodeError(f"co-located {', '.join(self.members)}: sending on {b.channel_info} failed: {exc}") \
+                    from exc
+
+    def close(self, member: str) -> None:
+        """``member`` stopped: nothing more is queued for it."""
+        for ports in self.ports.values():
+            for p in ports:
+                if p.owner == member:
+                    p.open = False
+                    p.queue.clear()
+
+    def shutdown(self) -> None:
+        """Close every port (the uplinks belong to whoever opened them)."""
+        for ports in self.ports.values():
+            for p in ports:
+                p.shutdown()
+
+    def stats(self) -> dict[str, Any]:
+        return {"members": list(self.members), "uplinks": {n: b.channel_info for n, b in self.uplinks.items()},
+                "frames_up": self.frames_up, "frames_down": self.frames_down,
+                "port_overflows": sum(p.overflowed for ps in self.ports.values() for p in ps)}
+
+
+class RealtimeGroup:
+    """Several :class:`RealtimeRuntime` s in one loop on the wall clock (module docstring).
+
+    Parameters
+    ----------
+    nodes : the members' runtimes, built on :meth:`LocalFabric.buses_for` (one shared epoch)
+    fabric : their in-process buses and uplinks
+    spin_ns : spin this long before each deadline instead of sleeping
+    """
+
+    def __init__(self, nodes: Sequence[RealtimeRuntime], fabric: LocalFabric, harness: Harness, *,
+                 spin_ns: int = DEFAULT_SPIN_NS, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+        if not nodes:
+            raise NodeError("a co-located group needs at least one device")
+        self.nodes = [n for n in dataflow_order(list(nodes), harness) if isinstance(n, RealtimeRuntime)]
+        self.fabric = fabric
+        self.spin_ns = spin_ns
+        self._clock_ns = clock_ns
+        self.os_setup: RtSetup | None = None
+        self.wakes = 0
+        self.loop_cpu_s = 0.0
+        self.loop_wall_s = 0.0
+
+    @property
+    def epoch_ns(self) -> int | None:
+        return self.nodes[0].epoch_ns
+
+    @epoch_ns.setter
+    def epoch_ns(self, value: int | None) -> None:
+        for n in self.nodes:
+            n.epoch_ns = value
+
+    def _wait_until(self, deadline_ns: int) -> None:
+        clock = self._clock_ns
+        left = deadline_ns - clock()
+        if left > self.spin_ns:
+            time.sleep((left - self.spin_ns) / 1e9)
+        while clock() < deadline_ns:
+            pass
+
+    def run(self, progress: Callable[[int], None] | None = None) -> None:
+        """Run every member until each has stopped (device finished, inputs ended, duration up)."""
+        clock = self._clock_ns
+        set_timer_slack()
+        if self.epoch_ns is None:
+            for n in self.nodes:
+                warm_up(n.device)
+            self.epoch_ns = clock() + 100_000_000
+        assert self.epoch_ns is not None  # set just above
+        gc_mode = quiet_gc()
+        if self.os_setup is not None:
+            self.os_setup.gc = gc_mode
+        for n in self.nodes:
+            n.os_setup = self.os_setup
+        self._wait_until(self.epoch_ns)
+        now = clock()
+        for n in self.nodes:
+            n.start(now)
+        active = list(self.nodes)
+        fabric = self.fabric
+        cpu0, wall0 = time.process_time(), now
+        try:
+            while active:
+                self._wait_until(min(n.next_deadline_ns for n in active))
+                self.wakes += 1
+                fabric.begin_batch()
+                try:
+                    fabric.pump()
+                    for n in list(active):
+                        now = clock()
+                        if n.next_deadline_ns > now:
+                            continue
+                        n.cycle(now)
+                        if n.should_stop():
+                            n.stop(clock())
+                            fabric.close(n.name)
+                            active.remove(n)
+                finally:
+                    fabric.end_batch()
+                collect_young()
+                if progress is not None:
+                    progress(max(n.t_done_ns for n in self.nodes))
+        finally:
+            restore_gc()
+            self.loop_cpu_s = time.process_time() - cpu0
+            self.loop_wall_s = (clock() - wall0) / 1e9
+            for n in active:  # an error ended the loop: their loop times still count
+                n.stop(clock(), finish=False)
+
+    def stats(self) -> dict[str, Any]:
+        """The group's own figures (each member's are in its ``realtime_stats``)."""
+        return {**self.fabric.stats(), "wakes": self.wakes,
+                "cpu_percent": round(100 * self.loop_cpu_s / self.loop_wall_s, 1) if self.loop_wall_s else None}
