@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
 import can
@@ -61,6 +61,7 @@ class LocalPort(can.BusABC):
         self.bus_name = bus_name
         self.owner = owner
         self.queue: deque[can.Message] = deque(maxlen=PORT_FRAMES)
+        self.ignored: frozenset[int] = frozenset()
         self.open = True
         self.overflowed = 0
         self.channel_info = f"in-process bus {bus_name} ({owner} co-located)"
@@ -77,8 +78,12 @@ class LocalPort(can.BusABC):
         q = self.queue
         return q.popleft() if q else None
 
+    def ignore_ids(self, ids: Iterable[int], extended: bool = False) -> None:
+        """Do not queue frames with these (standard) IDs for this member: it would only count them."""
+        self.ignored = frozenset() if extended else frozenset(ids)
+
     def deliver(self, msg: can.Message) -> None:
-        if self.open:
+        if self.open and msg.arbitration_id not in self.ignored:
             if len(self.queue) == PORT_FRAMES:
                 self.overflowed += 1
             self.queue.append(msg)
@@ -252,6 +257,7 @@ class RealtimeGroup:
             self.os_setup.gc = gc_mode
         for n in self.nodes:
             n.os_setup = self.os_setup
+            n.ignore_unread()
         self._wait_until(self.epoch_ns)
         now = clock()
         for n in self.nodes:

@@ -59,8 +59,8 @@ from bridge.runtime.streams import (
     LostSamples,
     OutStream,
     StreamReadError,
-    WireMessage,
 )
+from bridge.transports.message import WireMessage
 from firmware_sim.base import ArrayF, Device, DeviceState, Inputs, Outputs
 from protocols.counters import unwrap
 from protocols.errors import FrameError, HilbridgeError
@@ -633,6 +633,14 @@ class NodeRuntime(Inputs, Outputs):
         return {cid: item for (cid, ext), (_bus, item) in self.link_of(bus).table.items()
                 if not ext and isinstance(item, StreamWire)}
 
+    def ignore_unread(self) -> None:
+        """Ask every bus of ours that can filter (``ignore_ids``: the hub client, an in-process port)
+        to drop the stream IDs we neither read nor take promises from. Only for buses that are ours
+        alone (one node per process, or a co-located member's port)."""
+        for link in self.links:
+            if hasattr(link.bus, "ignore_ids"):
+                link.bus.ignore_ids(self.ignored_ids(link.bus))
+
     def poll(self, drain: bool = True) -> bool:
         """Drain every bus without blocking and advance; True if anything happened."""
         self.run_soon_calls()
@@ -716,9 +724,7 @@ class NodeRuntime(Inputs, Outputs):
 
     def run(self, progress: Callable[[int], None] | None = None, *, barrier: bool = True) -> None:
         """Run this node alone until its device finishes (one node per process)."""
-        for link in self.links:  # the buses are ours alone: let them drop what we never read
-            if hasattr(link.bus, "ignore_ids"):
-                link.bus.ignore_ids(self.ignored_ids(link.bus))
+        self.ignore_unread()
         if barrier:
             # peers may still be importing (slow in VMs): give them the input timeout
             self.boot_barrier(timeout_s=max(30.0, self.input_timeout_s))

@@ -497,6 +497,7 @@ class RealtimeRuntime(NodeRuntime):
 
     def run(self, progress: Callable[[int], None] | None = None, *, barrier: bool = False) -> None:
         """Run the device in real time until it finishes, its inputs end, or the duration is up."""
+        self.ignore_unread()
         if barrier:
             self.boot_barrier()
         set_timer_slack()

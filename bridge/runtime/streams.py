@@ -23,7 +23,7 @@ from __future__ import annotations
 import struct
 from array import array
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Protocol
 
 import can
 import numpy as np
@@ -36,50 +36,9 @@ from protocols.frames import StreamCodec
 from protocols.wires import INDEX_HEADER_BYTES, StreamWire
 
 INF = 1 << 62
-
-
-class WireMessage(can.Message):
-    """A :class:`can.Message` that is cheap to build and to copy.
-
-    Buses that copy every frame they deliver (python-can's ``virtual`` does a ``deepcopy``
-    per receiver) spend most of a frame's cost in the generic copy; this one copies its
-    slots directly. It is a plain ``can.Message`` to every bus and reader.
-    """
-
-    __slots__ = ()
-
-    @classmethod
-    def frame(cls, can_id: int, extended: bool, data: bytes | bytearray, fd: bool) -> WireMessage:
-        m = cls.__new__(cls)
-        m.timestamp = 0.0
-        m.arbitration_id = can_id
-        m.is_extended_id = extended
-        m.is_remote_frame = False
-        m.is_error_frame = False
-        m.channel = None
-        m.data = bytearray(data)
-        m.dlc = len(data)
-        m.is_fd = fd
-        m.is_rx = True  # python-can's default for a new message
-        m.bitrate_switch = fd
-        m.error_state_indicator = False
-        return m
-
-    def __deepcopy__(self, memo: dict[int, Any] | None) -> WireMessage:
-        m = WireMessage.__new__(WireMessage)
-        m.timestamp = self.timestamp
-        m.arbitration_id = self.arbitration_id
-        m.is_extended_id = self.is_extended_id
-        m.is_remote_frame = self.is_remote_frame
-        m.is_error_frame = self.is_error_frame
-        m.channel = self.channel
-        m.data = bytearray(self.data)
-        m.dlc = self.dlc
-        m.is_fd = self.is_fd
-        m.is_rx = self.is_rx
-        m.bitrate_switch = self.bitrate_switch
-        m.error_state_indicator = self.error_state_indicator
-        return m
+#: Reads of up to this many instants compute their rows in plain Python: one servo period's
+#: reads are a few instants, where each numpy call costs more than the arithmetic.
+SMALL_READ = 16
 
 
 class StreamReadError(HilbridgeError, RuntimeError):
@@ -131,7 +90,9 @@ class InputStore(Protocol):
 class SampleBuffer:
     """Samples of one wire by index: ``data[0]`` is the value before sample 0, sample k is ``data[k + 1]``.
 
-    Grows geometrically; ``n`` samples are held.
+    Grows geometrically; ``n`` samples are held. Frames that arrive in order are kept as bytes
+    (:meth:`_push_raw`) and decoded together when a device reads (:meth:`materialize`): one
+    numpy decode per read instead of one per frame; ``n`` counts them already.
     """
 
     def __init__(self, wire: StreamWire) -> None:
@@ -150,6 +111,27 @@ class SampleBuffer:
         self._row_shift = wire.period_ns - wire.latency_ns
         # counts -> what is on the wire: volts for analog, counts otherwise
         self.scale = float(self.codec.to_wire_values(np.ones(1))[0])
+        self.raw: list[bytes | bytearray] = []
+
+    def _push_raw(self, data: bytes | bytearray) -> None:
+        """The next frame, in order: hold its payload undecoded."""
+        self.raw.append(data[INDEX_HEADER_BYTES:self.need])
+        self.n += self.shape[0]
+
+    def materialize(self) -> None:
+        """Decode the held payloads into ``data`` (the last len(raw) frames' samples, up to n − 1)."""
+        raw = self.raw
+        k = len(raw) * self.shape[0]
+        self.raw = []
+        body = raw[0] if len(raw) == 1 else b"".join(raw)
+        n0 = self.n - k  # the held samples before these
+        if self.n + 1 > len(self.data):
+            grown = np.zeros((max(2 * len(self.data), self.n + 1), self.data.shape[1]))
+            grown[: n0 + 1] = self.data[: n0 + 1]
+            self.data = grown
+        # decode and scale straight into the store (same values as frombuffer(...) * scale)
+        np.multiply(np.frombuffer(body, self.dtype).reshape(k, self.shape[1]), self.scale,
+                    out=self.data[n0 + 1 : self.n + 1])
 
     def _reserve(self, n_total: int) -> None:
         """Room for samples 0..n_total−1 (keeps the held ones)."""
@@ -177,9 +159,6 @@ class InStream(SampleBuffer):
         self.future: dict[int, ArrayF] = {}
         self.duplicates = 0
         self.reordered = 0
-        # Frames that arrived in order are kept as bytes and decoded together when a device
-        # reads (one numpy decode per read instead of one per frame); n counts them already.
-        self.raw: list[bytes | bytearray] = []
 
     # -- filing ------------------------------------------------------------------------------
     def receive(self, data: bytes | bytearray) -> None:
@@ -191,25 +170,9 @@ class InStream(SampleBuffer):
         index = n + (delta - 0x10000 if delta >= 0x8000 else delta)
         if index == n and not self.future:  # the usual case: the next frame, in order
             self.frames += 1
-            self.raw.append(data[INDEX_HEADER_BYTES:self.need])
-            self.n = n + self.shape[0]
+            self._push_raw(data)
         else:
             self.store(index, self._values(data))
-
-    def materialize(self) -> None:
-        """Decode the held payloads into ``data`` (the last len(raw) frames' samples, up to n − 1)."""
-        raw = self.raw
-        k = len(raw) * self.shape[0]
-        self.raw = []
-        body = raw[0] if len(raw) == 1 else b"".join(raw)
-        n0 = self.n - k  # the held samples before these
-        if self.n + 1 > len(self.data):
-            grown = np.zeros((max(2 * len(self.data), self.n + 1), self.data.shape[1]))
-            grown[: n0 + 1] = self.data[: n0 + 1]
-            self.data = grown
-        # decode and scale straight into the store (same values as frombuffer(...) * scale)
-        np.multiply(np.frombuffer(body, self.dtype).reshape(k, self.shape[1]), self.scale,
-                    out=self.data[n0 + 1 : self.n + 1])
 
     def store(self, index: int, values: ArrayF) -> None:
         """File the samples of a frame whose first sample is ``index`` (any order)."""
@@ -240,15 +203,28 @@ class InStream(SampleBuffer):
         if self.raw:
             self.materialize()
         # row of sample floor((t − latency)/T) in data, which holds the value before sample 0
-        # in row 0: floor((t − latency + T)/T), clamped at 0
-        row = (np.asarray(t_ns, dtype=np.int64) + self._row_shift) // self.period_ns
+        # in row 0: floor((t − latency + T)/T); rows below 0 read row 0, rows past n (an ended
+        # producer) the last one
+        t = np.asarray(t_ns, dtype=np.int64)
         n = self.n
-        if row.size and self.end_ns is None and int(row.max()) > n:
-            raise StreamReadError(
-                f"device read {self.wire.name!r} at t={int(np.max(t_ns))} ns, sample {int(row.max()) - 1}, "
-                f"but only {n} samples are held (device read past t_end: a device bug)")
-        # rows below 0 read the value before sample 0, rows past n (an ended producer) the last one
+        if t.size <= SMALL_READ:
+            shift, period = self._row_shift, self.period_ns
+            rows = [(x + shift) // period for x in t.reshape(-1).tolist()]
+            hi = max(rows, default=0)
+            if hi > n and self.end_ns is None:
+                self._past_end(t, hi)
+            if hi > n or min(rows, default=0) < 0:
+                rows = [0 if r < 0 else n if r > n else r for r in rows]
+            return self.data.take(rows, axis=0)
+        row = (t + self._row_shift) // self.period_ns
+        if self.end_ns is None and int(row.max()) > n:
+            self._past_end(t, int(row.max()))
         return self.data[: n + 1].take(row, axis=0, mode="clip")
+
+    def _past_end(self, t: npt.NDArray[np.int64], row: int) -> None:
+        raise StreamReadError(
+            f"device read {self.wire.name!r} at t={int(np.max(t))} ns, sample {row - 1}, "
+            f"but only {self.n} samples are held (device read past t_end: a device bug)")
 
     def at(self, t_ns: int) -> ArrayF:
         if self.raw:
@@ -318,10 +294,16 @@ class LatestValueStore(SampleBuffer):
         epoch = self.arrival.epoch_ns
         if epoch is not None:
             self.latency_ns_series.append(self.arrival.ns - epoch - index * self.period_ns)
-        self.store(index, self._values(data))
+        if index == self.n:  # the usual case: the next frame, in order
+            self.frames += 1
+            self._push_raw(data)
+        else:
+            self.store(index, self._values(data))
 
     def store(self, index: int, values: ArrayF) -> None:
         """File the samples of a frame whose first sample is ``index``: hold gaps, drop late frames."""
+        if self.raw:
+            self.materialize()
         self.frames += 1
         if index < self.n:
             self.late_frames += 1
@@ -337,17 +319,31 @@ class LatestValueStore(SampleBuffer):
 
     def read(self, idx: npt.NDArray[np.int64]) -> ArrayF:
         """Values of samples ``idx``: zero before the first, the latest one for those not received."""
+        if self.raw:
+            self.materialize()
         n = self.n
         if idx.size and int(idx.max()) >= n:
             self.stale_reads += int(np.count_nonzero(idx >= n))
-            idx = np.minimum(idx, n - 1)
-        return self.data[np.maximum(idx, -1) + 1]
+        # row idx + 1 of data, clipped to [0, n]: zero before the first, the latest after it
+        return self.data[: n + 1].take(idx + 1, axis=0, mode="clip")
 
     def sample(self, t_ns: npt.ArrayLike) -> ArrayF:
         t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
-        return self.read((t - self.latency_ns) // self.period_ns)
+        if t.size > SMALL_READ:
+            return self.read((t - self.latency_ns) // self.period_ns)
+        if self.raw:
+            self.materialize()
+        n, shift, period = self.n, self._row_shift, self.period_ns
+        rows = [(x + shift) // period for x in t.tolist()]  # sample index + 1
+        if rows and (max(rows) > n or min(rows) < 0):
+            stale = sum(1 for r in rows if r > n)
+            self.stale_reads += stale
+            rows = [0 if r < 0 else n if r > n else r for r in rows]
+        return self.data.take(rows, axis=0)
 
     def at(self, t_ns: int) -> ArrayF:
+        if self.raw:
+            self.materialize()
         idx = (t_ns - self.latency_ns) // self.period_ns
         if idx >= self.n:
             self.stale_reads += 1

@@ -40,6 +40,7 @@ from typing import Any
 import can
 from can import CanProtocol
 
+from bridge.transports.message import WireMessage
 from protocols.socketcand import DEFAULT_PORT, FD_FLAG_BRS, FD_FLAG_ESI
 from protocols.wires import FD_LENGTHS
 
@@ -138,6 +139,7 @@ class HubBus(can.BusABC):
             )
         append = self._queue.append
         Message = can.Message
+        received = WireMessage.received  # the data frames: can.Message's fields, ~3x faster to build
         a2b = binascii.a2b_hex
         channel = self.channel
         for piece in pieces:
@@ -149,34 +151,15 @@ class HubBus(can.BusABC):
                     verb = verb[3:]
                 if verb == b"frame":
                     ident = t[2]
-                    append(
-                        Message(
-                            timestamp=float(t[3]),
-                            arbitration_id=int(ident, 16),
-                            is_extended_id=len(ident) == 8,
-                            data=a2b(t[4]) if len(t) > 4 else None,
-                            is_rx=not own,
-                            channel=channel,
-                        )
-                    )
+                    append(received(float(t[3]), int(ident, 16), len(ident) == 8, a2b(t[4]) if len(t) > 4 else b"",
+                                    False, False, False, not own, channel))
                 elif verb == b"fdframe":
                     if not self._fd:
                         continue
                     ident = t[2]
                     flags = int(t[3], 16)
-                    append(
-                        Message(
-                            timestamp=float(t[4]),
-                            arbitration_id=int(ident, 16),
-                            is_extended_id=len(ident) == 8,
-                            data=a2b(t[5]) if len(t) > 5 else None,
-                            is_fd=True,
-                            bitrate_switch=bool(flags & FD_FLAG_BRS),
-                            error_state_indicator=bool(flags & FD_FLAG_ESI),
-                            is_rx=not own,
-                            channel=channel,
-                        )
-                    )
+                    append(received(float(t[4]), int(ident, 16), len(ident) == 8, a2b(t[5]) if len(t) > 5 else b"",
+                                    True, bool(flags & FD_FLAG_BRS), bool(flags & FD_FLAG_ESI), not own, channel))
                 elif verb == b"rtr":
                     ident = t[2]
                     append(

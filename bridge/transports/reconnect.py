@@ -5,7 +5,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -52,6 +52,7 @@ class ReconnectingBus(can.BusABC):
         self._bus: can.BusABC | None = open_bus()
         self._next_try = 0
         self._batch_depth = 0
+        self._ignored: tuple[frozenset[int], bool] | None = None
         self.outages: list[Outage] = []
         self.up_since_ns = clock_ns()
         self.channel_info = f"reconnecting {self._bus.channel_info}"
@@ -81,6 +82,8 @@ class ReconnectingBus(can.BusABC):
             return None
         now = self._clock_ns()
         self.up_since_ns = now
+        if self._ignored is not None and hasattr(self._bus, "ignore_ids"):
+            self._bus.ignore_ids(*self._ignored)  # the new connection filters as the old one did
         if self.outages and self.outages[-1].up_ns is None:
             o = self.outages[-1]
             o.up_ns = now
@@ -124,6 +127,16 @@ class ReconnectingBus(can.BusABC):
         if self._batch_depth == 0 and bus is not None and hasattr(bus, "end_batch"):
             try:
                 bus.end_batch(timeout)
+            except (can.CanOperationError, OSError) as exc:
+                self._down(exc)
+
+    def ignore_ids(self, ids: Iterable[int], extended: bool = False) -> None:
+        """Do not deliver these IDs (if the interface can filter; kept across reconnections)."""
+        self._ignored = (frozenset(ids), extended)
+        bus = self._bus
+        if bus is not None and hasattr(bus, "ignore_ids"):
+            try:
+                bus.ignore_ids(*self._ignored)
             except (can.CanOperationError, OSError) as exc:
                 self._down(exc)
 
