@@ -73,6 +73,8 @@ def cmd_run(args: argparse.Namespace) -> int:
             host, _, port = args.hub.rpartition(":")
             hub = (host or "127.0.0.1", int(port))
         _, hardware = prepare_config(args.config)  # a [hardware] table is for real time
+        realtime = realtime_options(args)  # refuses real-time options without --realtime
+        hardware = hardware.with_external(list(args.external))
         if hardware.devices and not args.realtime:
             return fail(f"{args.config} maps devices to interfaces ([hardware]): that needs --realtime")
         if args.realtime and Transport(args.transport) is Transport.VIRTUAL:
@@ -84,7 +86,7 @@ def cmd_run(args: argparse.Namespace) -> int:
                 args.experiment, compensation=args.compensation, tuning=args.tuning, tool=args.tool,
                 transport=Transport(args.transport), duration_s=args.duration, config=args.config,
                 settings=sets, seed=args.seed, report_dir=args.report, summary_path=args.summary, record=args.record,
-                hub_address=hub, show_progress=not args.quiet, realtime=realtime_options(args),
+                hub_address=hub, show_progress=not args.quiet, realtime=realtime,
                 hardware=hardware if args.realtime else None, time_origin=args.time_origin,
                 live_port=args.live, on_live=_say_live,
             )

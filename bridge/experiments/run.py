@@ -135,6 +135,8 @@ def run_experiment(
             summary["faults"] = out.faults()
             if realtime:
                 summary["realtime"] = realtime_summary(out.stats)
+                if "hub_os" in out.info:
+                    summary["realtime"]["hub"] = {"os": out.info["hub_os"]}
             if recorder is not None:
                 if record_path is not None:
                     summary["recording"] = str(record_path)

@@ -864,6 +864,12 @@ class HubServer:
         with self._cond:
             self._cond.notify_all()
 
+    @property
+    def thread_id(self) -> int | None:
+        """The OS thread id of the event loop started by :meth:`start` (None before, or in the
+        foreground): what a real-time run gives SCHED_FIFO and CPU affinity."""
+        return None if self._thread is None else self._thread.native_id
+
     # -- running -----------------------------------------------------------------------
     def _bind(self, infos: list[tuple[Any, ...]]) -> list[socket.socket]:
         """One listening socket per resolved address, all on one port (the first one's if 0)."""
