@@ -67,7 +67,7 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         injector.join(30)
         hub.stop()
     assert not errors, errors
-    return {"clean": clean, "dirty": dirty, "path": path}
+    return {"clean": clean.summary, "dirty": dirty.summary, "path": path}
 
 
 def test_the_summary_counts_what_each_node_could_not_use(runs: dict[str, Any]) -> None:

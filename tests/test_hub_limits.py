@@ -375,8 +375,8 @@ def test_a_runs_own_hub_needs_its_token_which_is_on_no_command_line(
         seen["stranger"] = stranger.reply()
         stranger.close()
         token = str(seen["token"]).encode()
-        children = [p.parent for p in Path("/proc").glob("[0-9]*/stat")
-                    if _parent_pid(p) == os.getpid()]
+        children = [p.parent for p in Path("/proc").glob("[0-9]*/stat")  # the run's node processes
+                    if _parent_pid(p) == os.getpid() and b"bridge.cli" in (p.parent / "cmdline").read_bytes()]
         seen["argv"] = [(c / "cmdline").read_bytes() for c in children]
         seen["in_env"] = [token in (c / "environ").read_bytes() for c in children]
 

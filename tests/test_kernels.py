@@ -111,11 +111,10 @@ def test_machine_kernel_spindle_events_and_chunking() -> None:
 @pytest.mark.usefixtures("restore_path")
 def test_rig_logs_identical_on_both_paths() -> None:
     """The whole one-process rig: every node's logs hash is the same on both paths."""
-    from bridge.run import run_rig
-    from bridge.transport import Transport
-
-    from bridge.analysis import logs_hash
-    from bridge.experiments import experiment_rig
+    from bridge.analysis.hashing import logs_hash
+    from bridge.experiments.registry import experiment_rig
+    from bridge.rig.orchestrate import run_rig
+    from bridge.transports.busmap import Transport
 
     hashes = []
     for path in ("numpy", "numba"):

@@ -66,7 +66,7 @@ def _distributions(modules: set[str]) -> set[str]:
 def test_one_version_source() -> None:
     assert "version" not in PYPROJECT["project"]
     assert "version" in PYPROJECT["project"]["dynamic"]
-    assert PYPROJECT["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "bridge.__version__"}
+    assert PYPROJECT["tool"]["setuptools"]["dynamic"]["version"] == {"attr": "bridge.provenance.__version__"}
     assert md.version("hilbridge") == bridge.__version__
 
 
