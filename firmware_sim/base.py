@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import difflib
 import enum
+import math
 from abc import ABC, abstractmethod
 from collections.abc import Mapping
 from dataclasses import dataclass
@@ -57,7 +58,12 @@ class Param:
     source: str = ""
 
     def validate(self, value: ParamValue) -> ParamValue:
-        """Coerce ``value`` to the default's type and check the range; raise naming the key."""
+        """Coerce ``value`` to the default's type and check the range; raise naming the key.
+
+        Any value, however large or malformed (``1e308`` for an integer, a 400-digit
+        integer, ``inf``, a table), is refused with a :class:`ParamError` before a number
+        reaches numpy.
+        """
         d = self.default
         try:
             if isinstance(d, bool):
@@ -65,28 +71,34 @@ class Param:
                     if value.lower() not in ("1", "0", "true", "false", "yes", "no", "on", "off"):
                         raise ValueError(value)
                     v: ParamValue = value.lower() in ("1", "true", "yes", "on")
-                else:
+                elif isinstance(value, bool | int | float):
                     v = bool(value)
+                else:
+                    raise TypeError(value)
             elif isinstance(d, int):
-                v = int(float(value)) if isinstance(value, str) else int(value)
-                if float(v) != float(value):
-                    raise ValueError(value)
+                v = _as_int(value)
             elif isinstance(d, float):
+                if not isinstance(value, str | int | float):
+                    raise TypeError(value)
                 v = float(value)
             else:
+                if not isinstance(value, str | int | float):
+                    raise TypeError(value)
                 v = str(value)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):
             raise ParamError(
-                f"{self.key}: {value!r} is not a valid {type(d).__name__}"
+                f"{self.key}: {_shown(value)} is not a valid {type(d).__name__}"
                 + (f" (one of: {', '.join(self.choices)})" if self.choices else f" ({self.range_text()})")
             ) from None
         if self.choices and str(v) not in self.choices:
-            raise ParamError(f"{self.key}: {v!r} is not one of {', '.join(self.choices)}")
+            raise ParamError(f"{self.key}: {_shown(v)} is not one of {', '.join(self.choices)}")
         if isinstance(v, int | float) and not isinstance(v, bool):
-            if not np.isfinite(v):
+            if isinstance(v, float) and not math.isfinite(v):
                 raise ParamError(f"{self.key}: {v!r} is not finite ({self.range_text()})")
+            # Python compares ints and floats exactly, whatever their size
             if (self.minimum is not None and v < self.minimum) or (self.maximum is not None and v > self.maximum):
-                raise ParamError(f"{self.key}: {v!r} {self.unit} is out of range ({self.range_text()})")
+                unit = f" {self.unit}" if self.unit else ""
+                raise ParamError(f"{self.key}: {_shown(v)}{unit} is out of range ({self.range_text()})")
         return v
 
     @property
@@ -111,6 +123,34 @@ class Param:
 
 class ParamError(HilbridgeError, ValueError):
     """An unknown key or an out-of-range value."""
+
+
+def _shown(value: object, limit: int = 40) -> str:
+    """``repr(value)`` cut to ``limit`` characters (an int of 5,000 digits has no repr at all)."""
+    if isinstance(value, int) and not isinstance(value, bool) and value.bit_length() > 128:
+        return f"an integer of about {int(value.bit_length() * 0.30103) + 1} digits"
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+def _as_int(value: object) -> int:
+    """An integer parameter value: an int, an integral finite float, or text of either.
+
+    Raises ValueError/TypeError/OverflowError for anything else (``1.5``, ``inf``, ``1e999``).
+    """
+    if isinstance(value, bool) or not isinstance(value, str | int | float):
+        raise TypeError(value)
+    if isinstance(value, int):
+        return value
+    if isinstance(value, str):
+        text = value.strip()
+        try:
+            return int(text)  # exact for long digit strings (up to Python's 4300-digit limit)
+        except ValueError:
+            value = float(text)
+    if not value.is_integer():  # also false for inf and nan
+        raise ValueError(value)
+    return int(value)
 
 
 class Params(Mapping[str, ParamValue]):

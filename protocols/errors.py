@@ -7,8 +7,11 @@ class HilbridgeError(Exception):
     The command line prints these as one line, ``hilbridge: error: …`` (``--debug`` shows the
     traceback); anything else that escapes is a bug. Subclasses also derive from the builtin
     they refine (ValueError for bad input, RuntimeError for a failed run), so callers that
-    catch those keep working.
+    catch those keep working. ``detail`` holds what does not fit the line (a node process's
+    stderr); the command line shows it with ``--debug``.
     """
+
+    detail: str = ""
 
 
 class ProtocolError(HilbridgeError, ValueError):

@@ -5,9 +5,11 @@ from __future__ import annotations
 import argparse
 import atexit
 import logging
+import os
 import shutil
 import sys
 import tempfile
+import traceback
 from pathlib import Path
 from typing import Any
 
@@ -187,7 +189,21 @@ def prepare_config(config: Path | None) -> tuple[Path | None, Hardware]:
     return split_config(config, _tmpdir())
 
 
+#: Set (to "1") by ``hilbridge --debug``; inherited by the node processes a run starts.
+DEBUG_ENV = "HILBRIDGE_DEBUG"
+
+
+def debugging() -> bool:
+    """True under ``--debug`` (here or in the ``hilbridge run`` that started this process)."""
+    return os.environ.get(DEBUG_ENV, "") == "1"
+
+
 def fail(msg: str, code: int = 2) -> int:
-    """Print ``hilbridge: error: MSG`` on stderr and return the exit code ``code``."""
+    """Print ``hilbridge: error: MSG`` on stderr and return the exit code ``code``.
+
+    Under ``--debug``, called while an exception is being handled, print its traceback first.
+    """
+    if debugging() and sys.exc_info()[1] is not None:
+        traceback.print_exc(file=sys.stderr)
     print(f"hilbridge: error: {msg}", file=sys.stderr)
     return code

@@ -12,6 +12,7 @@ from bridge.cli.common import config_arg, fail, harness_or_fail, port_number
 from bridge.recording.format import RecordingError
 from bridge.recording.live import DEFAULT_PORT, frame_buses
 from bridge.recording.recorder import RunRecorder
+from bridge.rig.hardware import BusConfig, explain_open_error
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -45,8 +46,14 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else (1.0 if args.once else None)
     try:
         bus = can.cli.create_bus_from_namespace(args)
-    except (can.CanError, ValueError, OSError, ImportError) as exc:
-        return fail(f"cannot open the bus: {exc}")
+    except Exception as exc:  # any backend's failure to open, in its own words (python-can wraps it)
+        cause = exc.__cause__ if isinstance(exc, argparse.ArgumentError) and exc.__cause__ is not None else exc
+        if "interface" not in args:
+            return fail(f"cannot open a bus: {cause} (give it: --interface … --channel …, e.g. -i socketcan -c vcan0, "
+                        "or -i hilbridge -c sensor for a hub)")
+        cfg = BusConfig(str(args.interface), str(getattr(args, "channel", None)),
+                        dict(getattr(args, "bus_kwargs", {}) or {}))
+        return fail(f"cannot open the bus {cfg.interface}:{cfg.channel}: {explain_open_error(cfg, cause)}")
     title = f"{getattr(args, 'interface', '?')}:{getattr(args, 'channel', '?')}"
     live = None
     if args.live is not None:

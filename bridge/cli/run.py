@@ -61,6 +61,15 @@ def _say_live(url: str) -> None:
           file=sys.stderr, flush=True)
 
 
+def hub_address(text: str) -> tuple[str, int]:
+    """``--hub HOST:PORT`` (or ``:PORT``, ``PORT``: on 127.0.0.1) as (host, port); ParamError if malformed."""
+    host, _, port = text.rpartition(":")
+    host = host.strip("[]") or "127.0.0.1"
+    if not port.isdigit() or not 1 <= int(port) <= 65535:
+        raise ParamError(f"--hub expects HOST:PORT with a port 1..65535 (e.g. 127.0.0.1:29536), got {text!r}")
+    return host, int(port)
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     # imported here: every command module is imported by every `hilbridge` process (node processes
     # too), and the run's machinery (recorder, real time, orchestration) is only this command's
@@ -68,10 +77,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
     try:
         sets = parse_sets(args.sets)
-        hub = None
-        if args.hub:
-            host, _, port = args.hub.rpartition(":")
-            hub = (host or "127.0.0.1", int(port))
+        hub = hub_address(args.hub) if args.hub else None
         _, hardware = prepare_config(args.config)  # a [hardware] table is for real time
         realtime = realtime_options(args)  # refuses real-time options without --realtime
         hardware = hardware.with_external(list(args.external))

@@ -103,6 +103,7 @@ def build_rig(settings: RigSettings) -> tuple[Rig, dict[str, Any]]:
         explicit["pmac.stop_after_s"] = settings.duration_s
     rig = make_rig(exp.spec, presets=preset.presets, config=settings.config, values=explicit,
                    seed=settings.seed, experiment=exp.name)
+    check_stop_time(rig, "--duration" if settings.duration_s is not None else "pmac.stop_after_s")
     p = rig.params
     config = None
     if settings.config is not None:
@@ -119,6 +120,23 @@ def build_rig(settings: RigSettings) -> tuple[Rig, dict[str, Any]]:
         "duration_s": settings.duration_s,
     }
     return rig, record
+
+
+def check_stop_time(rig: Rig, setting: str) -> None:
+    """Refuse a stop time shorter than one servo period (it would end before the first tick).
+
+    The servo period is the controller's output wire period (the 752 Hz servo wire of the
+    thesis rig, the torque command of the feed-drive rig). ``pmac.stop_after_s`` = 0 means
+    no stop; anything in (0, T) used to round to 0 ns and silently ran the whole program.
+    """
+    stop_s = rig.params.f("pmac.stop_after_s")
+    periods = [w.period_ns for w in rig.harness.outputs_of("pmac")]
+    if not periods or stop_s == 0:
+        return
+    period_s = min(periods) / 1e9
+    if stop_s < period_s:
+        raise ParamError(f"{setting} {stop_s:g} s is shorter than one servo period ({period_s * 1e3:.4g} ms): "
+                         f"give at least {period_s:.6f} s (or leave it out for the whole program)")
 
 
 def changed_keys(rig: Rig) -> list[str]:

@@ -57,18 +57,54 @@ def parse_sets(items: Iterable[str]) -> dict[str, str]:
 HARDWARE_TABLE = "hardware"
 
 
+#: Deepest nesting of tables a rig config may have (``[hardware.pmac.buses]`` is 3).
+MAX_TABLE_DEPTH = 8
+
+
 def read_toml(path: Path | str) -> dict[str, Any]:
-    """The TOML table of a config file; ParamError for a missing or invalid file."""
+    """The TOML table of a config file, with one clear ParamError for any file that cannot be one.
+
+    Refused: a missing file, a directory, an unreadable file, text that is not UTF-8 TOML,
+    a number too long for Python to read, and tables nested deeper than
+    :data:`MAX_TABLE_DEPTH` (also those too deep for the TOML parser itself).
+    """
     path = Path(path)
     try:
         with path.open("rb") as fh:
-            return tomllib.load(fh)
+            table = tomllib.load(fh)
     except FileNotFoundError:
-        raise ParamError(f"config file {path} does not exist") from None
+        raise ParamError(f"config file {path} does not exist (give the path of a rig TOML file)") from None
     except IsADirectoryError:
-        raise ParamError(f"config file {path} is a directory") from None
+        raise ParamError(f"config {path} is a directory: give a rig TOML file") from None
+    except OSError as exc:
+        raise ParamError(f"config file {path} cannot be read: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ParamError(f"config file {path} is not valid TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ParamError(f"config file {path} is not UTF-8 text (byte {exc.start}): is it a rig TOML file?") from None
+    except ValueError:  # tomllib's own: an integer of more than Python's 4300 digits
+        raise ParamError(f"config file {path} holds a number too long to read (thousands of digits): no "
+                         "parameter is that large") from None
+    except RecursionError:
+        raise ParamError(f"config file {path} nests tables or arrays too deeply to read: a rig config has "
+                         f"at most {MAX_TABLE_DEPTH} levels") from None
+    _check_depth(table, path)
+    return table
+
+
+def _check_depth(table: Mapping[str, Any], path: Path) -> None:
+    """Refuse tables nested deeper than MAX_TABLE_DEPTH (iteratively: no recursion limit to hit)."""
+    stack: list[tuple[Any, str, int]] = [(table, "", 0)]
+    while stack:
+        node, prefix, depth = stack.pop()
+        items = node.items() if isinstance(node, Mapping) else enumerate(node) if isinstance(node, list) else ()
+        for k, v in items:
+            if isinstance(v, Mapping | list):
+                key = f"{prefix}{k}"
+                if depth + 1 > MAX_TABLE_DEPTH:
+                    raise ParamError(f"config file {path}: {key[:60]}{'…' if len(key) > 60 else ''} nests deeper "
+                                     f"than {MAX_TABLE_DEPTH} levels: a rig config is flat tables of parameters")
+                stack.append((v, key + ".", depth + 1))
 
 
 def read_config(path: Path | str) -> dict[str, ParamValue]:

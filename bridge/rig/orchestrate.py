@@ -14,6 +14,8 @@ import itertools
 import json
 import os
 import secrets
+import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -88,6 +90,7 @@ def run_rig(
         return _run_processes(rig, socketcan_map(rig.harness, vcan_channel), transport, progress, workdir,
                               on_frame, **rt)
     if hub_address is not None:
+        check_hub(*hub_address)
         return _run_processes(rig, hub_map(rig.harness, *hub_address), transport, progress, workdir, on_frame,
                               **rt)
     from bridge.transports.hub import HubServer
@@ -133,6 +136,16 @@ def _hub_realtime(hub: Any, realtime: Any) -> dict[str, Any]:
     if hasattr(os, "sched_getaffinity"):
         out["cpus"] = sorted(os.sched_getaffinity(tid))
     return out
+
+
+def check_hub(host: str, port: int, timeout_s: float = 5.0) -> None:
+    """Refuse a run on a hub that does not answer, before any node starts (RunError naming --hub)."""
+    try:
+        with socket.create_connection((host, port), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise RunError(f"--hub {host}:{port}: no hub answers there ({exc.strerror or exc}): start one with "
+                       f"`hilbridge hub --port {port}`, or leave out --hub and the run starts its own") from None
 
 
 def _run_in_process(rig: Rig, progress: Callable[[float], None] | None,
@@ -266,8 +279,10 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
         if failed:
             node, code = failed
             stderr_files[node].seek(0)
-            tail = stderr_files[node].read()[-3000:]
-            raise RunError(f"node {node!r} exited with code {code} ({transport.value}):\n{tail}")
+            err = stderr_files[node].read()
+            failure = RunError(node_failure(node, code, transport, err))
+            failure.detail = f"stderr of node {node!r}:\n{err[-20000:]}"
+            raise failure
         wall = time.perf_counter() - t0
         logs: dict[str, Logs] = {}
         stats: dict[str, dict[str, Any]] = {}
@@ -311,6 +326,29 @@ def process_groups(rig: Rig, hardware: Any, realtime: bool) -> list[list[str]]:
     if not (realtime and external and len(emulated) > 1):
         return [[n] for n in devices]
     return [emulated] + [[n] for n in devices if n not in emulated]
+
+
+def node_failure(node: str, code: int, transport: Transport, stderr: str) -> str:
+    """What a node process that exited with ``code`` tells: its own error line, or how it died.
+
+    A node reports its failures as ``hilbridge: error: …`` (the last such line is its
+    reason); a node killed by a signal (``code`` < 0) has none, so the signal is named.
+    """
+    how = f"exited with code {code}"
+    if code < 0:
+        try:
+            how = f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            how = f"was killed by signal {-code}"
+    said = [ln.split("error:", 1)[1].strip() for ln in stderr.splitlines() if ln.startswith("hilbridge: error:")]
+    if said:
+        return f"node {node!r} {how} ({transport.value}): {said[-1]}"
+    last = next((ln.strip() for ln in reversed(stderr.splitlines()) if ln.strip()), "")
+    if code < 0:
+        return (f"node {node!r} {how} during the run ({transport.value}); the others were stopped. Rerun; "
+                "if it recurs, look for what ends the process (out of memory: `dmesg`)")
+    return (f"node {node!r} {how} ({transport.value})" + (f": {last[:300]}" if last else "")
+            + " (--debug shows its stderr)")
 
 
 def _follow_node(node: str, proc: subprocess.Popen[str], progress: Callable[[float], None] | None,
