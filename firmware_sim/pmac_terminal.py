@@ -50,7 +50,7 @@ from firmware_sim.motion import (
     mode_to_text,
 )
 from firmware_sim.pmac import Axis, IVariables, Pmac, PmacError
-from protocols.frames import Mode
+from protocols.frames import Mode, StreamCodec
 from protocols.pmac_ascii import (
     Abort,
     BadLine,
@@ -232,6 +232,21 @@ class PmacTerminal:
     def _counts(self, metres: float) -> float:
         return metres / self.pmac.m_per_count
 
+    def _max_counts(self) -> float:
+        """Largest position magnitude, counts: what the 32-bit encoder input can report.
+
+        A jog target or band beyond it could never be reached or told apart, so it is
+        refused (ERR003) instead of driving the axis into a fatal following error.
+        """
+        _, lo, hi = StreamCodec(self.pmac.harness.wire("encoder")).count_range()
+        return float(min(-lo, hi))
+
+    def _max_jog_speed(self) -> float:
+        """Fastest jog, counts/ms: the controller's top programmed feed (``pmac.feed_mm_per_min``'s maximum)."""
+        top_mm_per_min = self.pmac.params.decls["pmac.feed_mm_per_min"].maximum
+        assert top_mm_per_min is not None  # declared with a range (firmware_sim/pmac.py)
+        return top_mm_per_min * 1e-3 / 60.0 / self.pmac.m_per_count * 1e-3
+
     @staticmethod
     def _note(outputs: Outputs, t_ns: int, text: str) -> None:
         outputs.note(t_ns, f"host link: {text} (from t = {t_ns * 1e-9:.6f} s)")
@@ -379,6 +394,11 @@ class PmacTerminal:
             target = float(cmd.counts or 0.0) * pm.m_per_count
         else:
             target = here + float(cmd.counts or 0.0) * pm.m_per_count
+        top = self._max_counts()
+        if not abs(self._counts(target)) <= top:  # also refuses inf and nan
+            raise CommandError(ErrorCode.DATA_ERROR, f"#{motor} jog target {format_tenths(self._counts(target))} "
+                                                     f"counts is beyond the encoder's range ±{format_value(top)} "
+                                                     "counts")
         try:
             pm.jog(ax, position_m=target, speed_m_per_s=speed if speed > 0 else None)
         except PmacError as exc:
@@ -455,6 +475,9 @@ class PmacTerminal:
             raise CommandError(ErrorCode.DATA_ERROR, "I10 is fixed by the harness's servo wire rate (pmac.loop_hz)")
         elif not (value >= 0 and math.isfinite(value)):
             raise CommandError(ErrorCode.DATA_ERROR, f"I{n} ({what}) must be >= 0, got {format_value(value)}")
+        elif value > (top := self._max_jog_speed() if n % 100 == 22 else self._max_counts()):
+            raise CommandError(ErrorCode.DATA_ERROR, f"I{n} ({what}) must be <= {format_value(top)}, got "
+                                                     f"{format_value(value)}")
         elif n % 100 == 22:
             self.jog_speed[n // 100 - 1] = float(value)
         else:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 import warnings
 from pathlib import Path
@@ -85,7 +86,9 @@ def _decode_to_output(args: argparse.Namespace, harness: Harness, columns: list[
     from bridge.recording.mcap_io import McapFormatError
 
     try:
-        messages = open_log(args.file, args.input_format)
+        log = iter(open_log(args.file, args.input_format))
+        first = next(log, None)  # a file that cannot be read at all fails here, before any output
+        messages = log if first is None else itertools.chain((first,), log)
         rows = decode_rows(messages, harness, columns, bus_map=bus_map, strict=args.strict, stats=stats)
         if args.format == "parquet":
             write_parquet(rows, columns, args.output)

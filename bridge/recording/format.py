@@ -54,3 +54,8 @@ LOGS_SUFFIX = ".npz.zst"
 
 class RecordingError(HilbridgeError, ValueError):
     """A recording that cannot be used for what was asked (names the file and what is missing)."""
+
+
+class LogFormatError(HilbridgeError, ValueError):
+    """A CAN log file (candump, BLF, ASC, MCAP, …) that cannot be read: the message names the
+    file, its format, where it breaks and what to do."""

@@ -2,11 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
-import re
 from collections import Counter
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -14,6 +14,9 @@ from typing import Any, TextIO
 import can
 import can.cli
 
+from bridge.recording.blf import BlfReader
+from bridge.recording.candump import MAX_LINE_CHARS, CandumpReader, looks_like_candump
+from bridge.recording.format import LogFormatError
 from protocols.decode import (
     DecodedFrame,
     FrameDecoder,
@@ -22,46 +25,118 @@ from protocols.decode import (
     harness_items,
     signals_of,
 )
-from protocols.errors import FrameError
+from protocols.errors import FrameError, HilbridgeError
 from protocols.wires import Harness, StreamWire
 
 # --- decode ---------------------------------------------------------------------------------
 
-_CANDUMP_LINE = re.compile(r"^\(\s*\d+(\.\d+)?\)\s+\S+\s+[0-9A-Fa-f]{1,8}#")
 _META_COLUMNS = ("time_s", "bus", "frame", "sample_index", "sample_time_s")
+#: Suffixes python-can's :func:`can.LogReader` reads (``.gz``: compressed ones of these).
+_PYTHON_CAN_SUFFIXES = {".blf": "BLF", ".asc": "ASC", ".csv": "python-can CSV", ".trc": "PCAN TRC",
+                        ".db": "python-can SQLite", ".mf4": "MF4", ".gz": "compressed log"}
 
 
 def open_log(path: Path, input_format: str = "auto") -> Iterable[can.Message]:
-    """Frames of a recording: MCAP by our reader, candump -L text by python-can's .log reader,
-    everything else by :func:`can.LogReader` (blf, asc, log, csv, trc, db, mf4)."""
-    if not path.is_file():
+    """Frames of a recording: MCAP by our reader, candump text (all three layouts) by
+    :class:`~bridge.recording.candump.CandumpReader`, BLF by :class:`~bridge.recording.blf.BlfReader`
+    (strict: python-can's can loop for ever on a damaged file), everything else by
+    :func:`can.LogReader` (asc, csv, trc, db, mf4).
+
+    Whatever is wrong with the file (empty, cut short, damaged, another format) ends in
+    one :class:`LogFormatError` naming the file, its format and how many frames came before
+    the damage, at opening or while iterating; never in the reader's own exception.
+    """
+    if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
+    if not path.is_file():
+        raise LogFormatError(f"{path} is not a file: give a recording (.mcap, .blf, .asc, .log, ...)")
     suffix = path.suffix.lower()
     fmt = input_format
     if fmt == "auto":
         if suffix == ".mcap":
             fmt = "mcap"
-        elif suffix in {".blf", ".asc", ".log", ".csv", ".trc", ".db", ".mf4"} or suffix == ".gz":
+        elif suffix == ".log":
+            fmt = "candump"
+        elif suffix in _PYTHON_CAN_SUFFIXES:
             fmt = "python-can"
         else:
-            with path.open("r", encoding="utf-8", errors="replace") as fh:
-                first = next((ln for ln in fh if ln.strip()), "")
-            if not _CANDUMP_LINE.match(first.strip()):
-                raise ValueError(
+            with path.open("rb") as fh:
+                head = fh.read(64 * 1024).decode("utf-8", errors="replace")
+            first = next((ln for ln in head.splitlines() if ln.strip()), "")
+            if not looks_like_candump(first[:MAX_LINE_CHARS]):
+                raise LogFormatError(
                     f"{path}: unknown log format (suffix {suffix or 'none'!r} and the first line is not "
-                    f"candump -L text like '(1.000000) vcan0 123#DEADBEEF'); use .mcap/.blf/.asc/.log or "
-                    "--input-format"
+                    f"candump text like '(1.000000) vcan0 123#DEADBEEF' or '  vcan0  123   [4]  DE AD BE EF'); "
+                    "use .mcap/.blf/.asc/.log or --input-format"
                 )
             fmt = "candump"
     if fmt == "mcap":
         from bridge.recording.mcap_io import McapReader
 
-        return McapReader(path)
+        return _Checked(lambda: McapReader(path), path, "MCAP")
     if fmt == "candump":
-        from can.io.canutils import CanutilsLogReader
+        return _Checked(lambda: CandumpReader(path), path, "candump")
+    if suffix == ".blf":
+        return _Checked(lambda: BlfReader(path), path, "BLF")
+    return _Checked(lambda: can.LogReader(path), path, _PYTHON_CAN_SUFFIXES.get(suffix, f"{suffix or 'log'}"))
 
-        return CanutilsLogReader(path)
-    return can.LogReader(path)
+
+class _Checked:
+    """Iterates a reader; any exception of the reader's own becomes one :class:`LogFormatError`.
+
+    Third-party readers (python-can's BLF and ASC readers, zlib, struct) fail on damaged
+    files with whatever their parsing hits (zlib.error, struct.error, BLFParseError,
+    ValueError, IndexError, ...): all of them mean the same thing here, so all are caught.
+    Our own errors (HilbridgeError: already one clear line) pass unchanged.
+    """
+
+    def __init__(self, make: Callable[[], Iterable[can.Message]], path: Path, fmt: str) -> None:
+        self.path = path
+        self.fmt = fmt
+        self.frames = 0
+        self._reader = self._guard(make)
+
+    def _guard(self, make: Callable[[], Iterable[can.Message]]) -> Iterable[can.Message]:
+        try:
+            return make()
+        except HilbridgeError:
+            raise
+        except Exception as exc:  # see the class docstring: any failure of a foreign reader
+            raise self._damaged(exc) from exc
+
+    def _damaged(self, exc: BaseException) -> LogFormatError:
+        cls = type(exc)
+        name = cls.__qualname__ if cls.__module__ == "builtins" else f"{cls.__module__.split('.')[0]}.{cls.__qualname__}"
+        why = f"{name}: {exc}" if str(exc) else name
+        why = why if len(why) <= 160 else why[:157] + "..."
+        size = self.path.stat().st_size if self.path.exists() else 0
+        if size == 0:
+            return LogFormatError(f"{self.path}: the file is empty (a {self.fmt} log needs at least its header)")
+        where = f"after {self.frames} frames" if self.frames else "before the first frame"
+        return LogFormatError(f"{self.path}: not a readable {self.fmt} file: damaged {where} ({why}); "
+                              f"{'the frames before it were decoded; ' if self.frames else ''}"
+                              "is the file complete and of this format (--input-format)?")
+
+    def __iter__(self) -> Iterator[can.Message]:
+        self.frames = 0
+        it = iter(self._reader)
+        try:
+            while True:
+                try:
+                    msg = next(it)
+                except StopIteration:
+                    return
+                except HilbridgeError:
+                    raise
+                except Exception as exc:  # see the class docstring
+                    raise self._damaged(exc) from exc
+                self.frames += 1
+                yield msg
+        finally:
+            stop = getattr(self._reader, "stop", None)
+            if stop is not None:
+                with contextlib.suppress(Exception):  # closing a damaged file must not hide why it failed
+                    stop()
 
 
 @dataclass(frozen=True)
