@@ -108,6 +108,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"hilbridge: warning: {sum(errors.values())} received frames could not be used and were ignored "
               f"({', '.join(f'{n} {k}' for n, k in errors.items())}): IDs not in the harness or data that does "
               "not decode, from another sender on the bus; frame_errors in the summary", file=sys.stderr)
+    foreign = {n: k for n, k in summary.get("foreign_frames", {}).items() if k}
+    if foreign:
+        print(f"hilbridge: warning: {sum(foreign.values())} received frames carried the rig's own IDs but cannot be "
+              f"from its nodes ({', '.join(f'{n} {k}' for n, k in foreign.items())}): a second sender uses those "
+              "IDs on the bus; they were dropped (foreign_frames in the summary, per frame in each node's stats)",
+              file=sys.stderr)
     print(json_text(summary))
     faults = summary.get("faults") or []
     if faults:

@@ -133,6 +133,8 @@ def run_experiment(
             # frames a node received but could not use: IDs not in the harness, data that does not decode
             summary["frame_errors"] = {n: int(s.get("frame_errors", 0)) for n, s in out.stats.items()}
             summary["faults"] = out.faults()
+            # frames with a node's own IDs, or a stream's, that the node's producer cannot have sent
+            summary["foreign_frames"] = {n: int(s.get("foreign_frames", 0)) for n, s in out.stats.items()}
             if realtime:
                 summary["realtime"] = realtime_summary(out.stats)
                 if "hub_os" in out.info:

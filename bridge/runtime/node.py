@@ -58,6 +58,7 @@ from bridge.runtime.streams import (
     InStream,
     LostSamples,
     OutStream,
+    SecondSender,
     StreamReadError,
 )
 from bridge.transports.message import WireMessage
@@ -165,7 +166,10 @@ class NodeRuntime(Inputs, Outputs):
         self.frames_received = 0
         #: Frames this node sent: (bus, 10 ms window of virtual time, dlc, fd, extended) -> count.
         self.traffic: Counter[tuple[str, int, int, bool, bool]] = Counter()
-        self.frame_errors: list[str] = []
+        self.frame_errors: list[str] = []  # the first 1000 texts
+        self.frame_error_count = 0
+        #: Frames with this node's own IDs, from someone else (a second sender as us), by frame name.
+        self.foreign_frames: Counter[str] = Counter()
         self.notes: list[tuple[int, str]] = []
         self.faults: list[tuple[str, Fault]] = []
         #: Events applied after their instant had passed (real time only; 0 in virtual time).
@@ -379,6 +383,8 @@ class NodeRuntime(Inputs, Outputs):
         s = self.inputs.get(wire.name)
         if s is not None:
             s.receive(data)
+        elif wire.producer == self.name:
+            self._own_id_from_elsewhere(wire)
 
     def handle_event_frame(self, ef: EventFrame, data: bytes | bytearray) -> None:
         """Hook: an event frame ``ef`` (control, conditions, heartbeat, fault) arrived.
@@ -389,6 +395,7 @@ class NodeRuntime(Inputs, Outputs):
         Override to observe events; call ``super().handle_event_frame(ef, data)``.
         """
         if ef.producer == self.name:
+            self._own_id_from_elsewhere(ef)
             return
         event = self._event_codecs[ef.name].decode(data)
         stamp_ns = event.time_us * 1000
@@ -416,10 +423,20 @@ class NodeRuntime(Inputs, Outputs):
         """
 
     def _frame_error(self, text: str) -> None:
+        self.frame_error_count += 1
         if len(self.frame_errors) < 1000:
             self.frame_errors.append(text)
         if len(self.frame_errors) <= 10:
             log.warning("%s: %s", self.name, text)
+
+    def _own_id_from_elsewhere(self, item: StreamWire | EventFrame) -> None:
+        """A frame with one of our own IDs arrived: nobody but us may send it (buses do not echo
+        a sender's frames), so another sender uses our ID. Counted, named once, ignored."""
+        self.foreign_frames[item.name] += 1
+        if self.foreign_frames[item.name] == 1:
+            log.warning("%s: received a frame with its own ID 0x%X (%s) on bus %r: another sender on the bus "
+                        "uses %s's IDs (ignored; hilbridge monitor shows the bus)", self.name, item.can_id,
+                        item.name, item.bus, self.name)
 
     def _promise(self, producer: str, bus: str, t_ns: int | None, wire: StreamWire | None = None,
                  data: bytes | bytearray | None = None) -> None:
@@ -446,6 +463,8 @@ class NodeRuntime(Inputs, Outputs):
             if s.wire.producer == producer:
                 try:
                     s.end(t_ns)
+                except SecondSender as exc:
+                    raise NodeError(f"{self.name}: {producer} ended, but {exc}") from None
                 except LostSamples as exc:
                     raise NodeError(
                         f"{self.name}: {producer} ended, but wire {exc.wire!r} lost samples {exc.first} to "
@@ -626,6 +645,7 @@ class NodeRuntime(Inputs, Outputs):
         return frozenset(
             cid for (cid, _ext), (_bus, item) in self.link_of(bus).table.items()
             if isinstance(item, StreamWire) and item.name not in self.inputs and item.name not in self._promising_wires
+            and item.producer != self.name  # our own IDs only arrive from another sender: count those
         )
 
     def stream_wires(self, bus: can.BusABC) -> dict[int, StreamWire]:
@@ -784,7 +804,10 @@ class NodeRuntime(Inputs, Outputs):
             "t_done_s": self.t_done_ns / 1e9,
             "frames_sent": self.frames_sent,
             "frames_received": self.frames_received,
-            "frame_errors": len(self.frame_errors),
+            "frame_errors": self.frame_error_count,
+            "foreign_frames": sum(self.foreign_frames.values()) + sum(s.counts()["foreign"] for s in self.inputs.values()),
+            "foreign_by_frame": {**self.foreign_frames,
+                                 **{k: f for k, s in self.inputs.items() if (f := s.counts()["foreign"])}},
             "state": self.device.state.value,
             "faults": self.fault_report(),
             "inputs": {k: s.counts() for k, s in self.inputs.items()},

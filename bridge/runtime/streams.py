@@ -20,6 +20,7 @@ Both keep ``data[0]`` as the value before the first sample (zero) and sample k a
 
 from __future__ import annotations
 
+import logging
 import struct
 from array import array
 from dataclasses import dataclass, field
@@ -35,6 +36,7 @@ from protocols.errors import HilbridgeError
 from protocols.frames import StreamCodec
 from protocols.wires import INDEX_HEADER_BYTES, StreamWire
 
+log = logging.getLogger("hilbridge.node")
 INF = 1 << 62
 #: Reads of up to this many instants compute their rows in plain Python: one servo period's
 #: reads are a few instants, where each numpy call costs more than the arithmetic.
@@ -51,6 +53,10 @@ class LostSamples(HilbridgeError, RuntimeError):
     def __init__(self, wire: str, first: int, last: int) -> None:
         super().__init__(f"wire {wire!r} lost samples {first} to {last} on the link")
         self.wire, self.first, self.last = wire, first, last
+
+
+class SecondSender(HilbridgeError, RuntimeError):
+    """A producer ended, and frames of its wire cannot all have been its own: another sender uses its ID."""
 
 
 class InputStore(Protocol):
@@ -84,7 +90,8 @@ class InputStore(Protocol):
         """
 
     def counts(self) -> dict[str, int]:
-        """Samples, frames, duplicates, reordered and gaps_open, for the node's statistics."""
+        """Samples, frames, duplicates, reordered, gaps_open and foreign (frames the producer
+        cannot have sent), for the node's statistics."""
 
 
 class SampleBuffer:
@@ -159,6 +166,8 @@ class InStream(SampleBuffer):
         self.future: dict[int, ArrayF] = {}
         self.duplicates = 0
         self.reordered = 0
+        self.foreign = 0  # frames that cannot be the producer's (see store), dropped
+        self.conflicts = 0  # of those, another frame for samples already held: which one is right is unknown
 
     # -- filing ------------------------------------------------------------------------------
     def receive(self, data: bytes | bytearray) -> None:
@@ -175,16 +184,32 @@ class InStream(SampleBuffer):
             self.store(index, self._values(data))
 
     def store(self, index: int, values: ArrayF) -> None:
-        """File the samples of a frame whose first sample is ``index`` (any order)."""
+        """File the samples of a frame whose first sample is ``index`` (any order).
+
+        A producer's frames start at multiples of the samples per frame from 0, and a
+        duplicate (a bus retransmission, a fault injector) repeats the same values: a frame
+        that breaks either came from another sender using the same ID, and is counted in
+        ``foreign`` and dropped. Another frame for samples already held is also a
+        ``conflict``: the values held may be the other sender's.
+        """
         if self.raw:
             self.materialize()
         self.frames += 1
+        if index < 0 or index % self.shape[0]:
+            self._foreign(index, conflict=False)
+            return
         if index < self.n:
-            self.duplicates += 1
+            if np.array_equal(self.data[index + 1 : index + 1 + len(values)], values):
+                self.duplicates += 1
+            else:
+                self._foreign(index, conflict=True)
             return
         if index > self.n:
             if index in self.future:
-                self.duplicates += 1
+                if np.array_equal(self.future[index], values):
+                    self.duplicates += 1
+                else:
+                    self._foreign(index, conflict=True)
             else:
                 self.reordered += 1
                 self.future[index] = values
@@ -192,6 +217,15 @@ class InStream(SampleBuffer):
         self._append(values)
         while self.n in self.future:
             self._append(self.future.pop(self.n))
+
+    def _foreign(self, index: int, *, conflict: bool) -> None:
+        self.foreign += 1
+        self.conflicts += conflict
+        if self.foreign == 1:
+            w = self.wire
+            log.warning("wire %r (ID 0x%X) carries a frame %s cannot have sent (%s sample %d): another sender uses "
+                        "its ID", w.name, w.can_id, w.producer,
+                        "other values for" if conflict else "starting at", index)
 
     # -- reading -----------------------------------------------------------------------------
     def horizon_ns(self) -> int:
@@ -239,15 +273,41 @@ class InStream(SampleBuffer):
 
     # -- the end -----------------------------------------------------------------------------
     def end(self, t_ns: int) -> None:
+        if self.future or self.conflicts:
+            self._second_sender(t_ns)
         if self.future:
             # Frames after a gap arrived but the gap never filled: in virtual time that is a
             # lost frame, and holding the last value would be a silently wrong result.
             raise LostSamples(self.wire.name, self.n, min(self.future) - 1)
         self.end_ns = t_ns
 
+    def _second_sender(self, end_ns: int) -> None:
+        """Raise SecondSender if the frames held cannot all be the producer's.
+
+        One producer sends its frames' first samples at multiples of the samples per frame
+        from index 0, never two different frames for one index, and nothing that starts at
+        or after its end. Misplaced frames alone were dropped and change nothing; a
+        conflict, frames beyond the end, or a gap beside misplaced frames mean that the
+        values held may be the other sender's.
+        """
+        w = self.wire
+        beyond = sum(1 for i in self.future if i * w.period_ns >= end_ns)
+        if not (self.conflicts or beyond or (self.future and self.foreign)):
+            return
+        what = []
+        if self.foreign:
+            what.append(f"{self.foreign} frames with sample indexes {w.producer} cannot have sent (not a frame "
+                        f"boundary, or a second, different frame for the same samples)")
+        if beyond:
+            what.append(f"{beyond} frames for samples after {w.producer} ended")
+        raise SecondSender(
+            f"wire {w.name!r} (ID 0x{w.can_id:X} on bus {w.bus!r}) has a second sender besides {w.producer}: "
+            f"{'; '.join(what)}. Its values cannot be trusted: take the other sender off the bus (hilbridge "
+            "monitor shows the traffic) and rerun")
+
     def counts(self) -> dict[str, int]:
         return {"samples": self.n, "frames": self.frames, "duplicates": self.duplicates,
-                "reordered": self.reordered, "gaps_open": len(self.future)}
+                "reordered": self.reordered, "gaps_open": len(self.future), "foreign": self.foreign}
 
 
 @dataclass
@@ -355,7 +415,7 @@ class LatestValueStore(SampleBuffer):
 
     def counts(self) -> dict[str, int]:
         return {"samples": self.n, "frames": self.frames, "duplicates": self.duplicates,
-                "reordered": self.reordered, "gaps_open": 0}
+                "reordered": self.reordered, "gaps_open": 0, "foreign": 0}
 
     def latencies_ns(self) -> npt.NDArray[np.int64]:
         """Link latency of every frame filed after the epoch: arrival − (epoch + first sample · T), ns."""
