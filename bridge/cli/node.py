@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import can.cli
 from bridge.cli.common import add_param_args, fail
 from bridge.experiments.registry import EXPERIMENTS, experiment_rig
 from bridge.rig.config import parse_sets
+from bridge.runtime.os_rt import process_age_s
 from bridge.transports.busmap import map_from_args
 from firmware_sim.base import ParamError
 
@@ -88,9 +90,12 @@ def cmd_node(args: argparse.Namespace) -> int:
     except Exception as exc:
         return fail(f"cannot open the buses for {args.device}: {exc}")
     try:
+        # A PMAC serving its host link waits for its peers for as long as it serves (alone, if need be).
         rt = NodeRuntime(rig.make_device(args.device), rig.harness, buses,
                          input_timeout_s=rig.params.f("run.input_timeout_s"),
-                         heartbeat_hz=rig.params.f("node.heartbeat_hz"))
+                         heartbeat_hz=rig.params.f("node.heartbeat_hz"),
+                         boot_timeout_s=math.inf if host_link is not None else rig.params.f("run.boot_timeout_s"),
+                         booted_s=process_age_s())
         last = [0.0]
 
         def progress(t_ns: int) -> None:
@@ -114,6 +119,9 @@ def cmd_node(args: argparse.Namespace) -> int:
                 return fail(str(exc))
             if args.host_link_pace > 0:
                 Pacer(rt.call_soon, lambda: rt.t_done_ns, args.host_link_pace).start()
+            peers = sorted({p for ps in rt.peers().values() for p in ps})
+            print(f"{args.device}: the host link serves now; the run starts once {', '.join(peers)} "
+                  "are on the bus (Ctrl-C ends)", file=sys.stderr, flush=True)
         if args.progress:  # built and on its buses: what the orchestrator's start-up progress counts
             print("ready", flush=True)
         try:

@@ -13,6 +13,7 @@ import numpy as np
 from bridge.rig.hardware import Hardware, Role, load_hardware
 from bridge.runtime.node import NodeRuntime
 from bridge.runtime.results import EXIT_FAULT, json_text
+from bridge.runtime.os_rt import process_age_s
 from firmware_sim.base import ParamError
 
 
@@ -167,7 +168,8 @@ def run_realtime_node(args: argparse.Namespace, rig: Any, hardware: Hardware | N
                 wrapped[id(b)] = FaultyBus(b, spec, ids=ids)
             run_buses[name] = wrapped[id(b)]
     kwargs: dict[str, Any] = {"input_timeout_s": rig.params.f("run.input_timeout_s"),
-                              "heartbeat_hz": rig.params.f("node.heartbeat_hz")}
+                              "heartbeat_hz": rig.params.f("node.heartbeat_hz"),
+                              "boot_timeout_s": rig.params.f("run.boot_timeout_s"), "booted_s": process_age_s()}
     if args.heartbeat_misses is not None:
         kwargs["heartbeat_misses"] = args.heartbeat_misses
     spin_ns: int | None = None

@@ -14,6 +14,9 @@ RIG_PARAMS: tuple[Param, ...] = (
     Param("run.seed", 1, "", 0, 2**31 - 1, "seed of every random stream in the rig (noise, form, runout phase)",
           source="modelling choice"),
     Param("run.input_timeout_s", 20.0, "s", 0.1, 3600, "wall time a node waits for an input before reporting it"),
+    Param("run.boot_timeout_s", 60.0, "s", 1.0, 86400,
+          "wall time a node waits at start for its peers' first frames (at least 4x its own start-up and "
+          "the slowest peer heard)", source="modelling choice: processes importing scipy in a slow VM take 20-30 s"),
     Param("bus.sensor.bitrate", 1_000_000, "bit/s", 10_000, 1_000_000, "CAN FD sensor bus nominal bitrate"),
     Param("bus.sensor.data_bitrate", 5_000_000, "bit/s", 0, 8_000_000, "CAN FD sensor bus data-phase bitrate"),
     Param("bus.control.bitrate", 1_000_000, "bit/s", 10_000, 1_000_000, "classic control bus bitrate"),

@@ -79,6 +79,8 @@ from protocols.wires import EventFrame, EventKind, Harness, StreamWire
 
 log = logging.getLogger("hilbridge.node")
 TRAFFIC_WINDOW_NS = 10_000_000  # bus traffic is accounted in 10 ms windows of virtual time
+#: The boot barrier waits at least this many times this node's own start-up and the slowest peer heard.
+BOOT_SCALE = 4.0
 
 #: (frame ID, extended?) -> (logical bus name, the wire or event frame with that ID there)
 DispatchTable = dict[tuple[int, bool], tuple[str, StreamWire | EventFrame]]
@@ -140,6 +142,10 @@ class NodeRuntime(Inputs, Outputs):
     input_store : the store of each input wire, ``input_store(wire)`` (an
         :class:`~bridge.runtime.streams.InputStore`; default the virtual-time
         :class:`~bridge.runtime.streams.InStream`)
+    boot_timeout_s : wall-clock seconds the boot barrier waits for peers at least (``inf``: for ever);
+        see :meth:`boot_barrier`
+    booted_s : wall-clock seconds this node took to start (process start to here), which the
+        boot barrier scales with
     """
 
     def __init__(
@@ -153,8 +159,12 @@ class NodeRuntime(Inputs, Outputs):
         clock: Callable[[], float] = time.monotonic,
         on_frame: Callable[[str, can.Message, bool], None] | None = None,
         input_store: Callable[[StreamWire], InputStore] = InStream,
+        boot_timeout_s: float = 60.0,
+        booted_s: float = 0.0,
     ) -> None:
         self.device = device
+        self.boot_timeout_s = boot_timeout_s
+        self.booted_s = booted_s
         self.name = device.name
         self.harness = harness
         self.input_timeout_s = input_timeout_s
@@ -704,26 +714,34 @@ class NodeRuntime(Inputs, Outputs):
             out[name] = {x.producer for x in self.harness.on_bus(name) if x.producer != self.name}
         return out
 
-    def boot_barrier(self, timeout_s: float = 30.0, announce_every_s: float = 0.02) -> None:
+    def boot_barrier(self, timeout_s: float | None = None, announce_every_s: float = 0.02) -> None:
         """Wait until every peer has been heard on every shared bus, announcing ourselves.
 
         Frames sent before a peer has joined its bus would be lost to it; a peer that has
         sent a frame is on the bus. Frames received meanwhile are kept (a peer that passed
         its barrier first may already be sending data).
+
+        This waits for boot announcements, not inputs: its limit is its own
+        (``timeout_s``, default :attr:`boot_timeout_s` = ``run.boot_timeout_s``; ``inf``
+        waits for ever), not the in-run input timeout. It scales with what it observes:
+        peers run the same software on the same machine, so the wait lasts at least
+        :data:`BOOT_SCALE` times this node's own start-up (:attr:`booted_s`) and
+        :data:`BOOT_SCALE` times the longest a peer heard so far took to be heard. The
+        error names the setting to raise.
         """
+        base = self.boot_timeout_s if timeout_s is None else timeout_s
         wanted = {(p, b) for b, ps in self.peers().items() for p in ps}
         producer_of = {(x.bus, x.can_id): x.producer for x in self.harness.items()}
         announce = [e for e in self.harness.events
                     if e.producer == self.name and e.kind is EventKind.HEARTBEAT and e.bus in self.buses]
-        heard: set[tuple[str, str]] = set()
+        heard: dict[tuple[str, str], float] = {}  # (peer, bus) -> seconds into the barrier it was first heard
         start = self.clock()
         next_announce = start
-        while not wanted <= heard:
+        while not wanted <= heard.keys():
             now = self.clock()
-            if now - start > timeout_s:
-                missing = ", ".join(f"{p} on {b}" for p, b in sorted(wanted - heard))
-                raise InputTimeout(f"node {self.name!r}: no peer frames within {timeout_s:g} s from {missing}: "
-                                   "are those nodes started and on the same buses?")
+            limit_s = max(base, BOOT_SCALE * self.booted_s, BOOT_SCALE * max(heard.values(), default=0.0))
+            if now - start > limit_s:
+                raise InputTimeout(self._boot_timeout_text(wanted, heard, now - start, base))
             if now >= next_announce:
                 for e in announce:
                     self.send(e.name, Heartbeat(NodeState.BOOT, 0, 0, 0))
@@ -734,20 +752,29 @@ class NodeRuntime(Inputs, Outputs):
                 while msg is not None:
                     for name in link.names:
                         src = producer_of.get((name, msg.arbitration_id))
-                        if src is not None:
-                            heard.add((src, name))
+                        if src is not None and src != self.name:
+                            heard.setdefault((src, name), self.clock() - start)
                     self.receive(msg, link)
                     msg = link.bus.recv(0.0)
         # One more announcement so peers still in their barrier hear us on every bus.
         for e in announce:
             self.send(e.name, Heartbeat(NodeState.READY, 0, 0, 0))
 
+    def _boot_timeout_text(self, wanted: set[tuple[str, str]], heard: Mapping[tuple[str, str], float],
+                           waited_s: float, base_s: float) -> str:
+        missing = ", ".join(f"{p} on {b}" for p, b in sorted(wanted - heard.keys()))
+        got = ", ".join(f"{p} on {b} after {t:.1f} s" for (p, b), t in sorted(heard.items()))
+        return (f"node {self.name!r} waited {waited_s:.1f} s at boot and never heard {missing}"
+                f"{f' (heard {got})' if got else ''}; this node took {self.booted_s:.1f} s to start. If those "
+                f"nodes are running on the same buses, they are slow to start (a slow or busy machine): raise "
+                f"run.boot_timeout_s (now {base_s:g} s; --set run.boot_timeout_s={max(2 * base_s, 120):g}); else "
+                "start them, or check that they are on the same buses")
+
     def run(self, progress: Callable[[int], None] | None = None, *, barrier: bool = True) -> None:
         """Run this node alone until its device finishes (one node per process)."""
         self.ignore_unread()
         if barrier:
-            # peers may still be importing (slow in VMs): give them the input timeout
-            self.boot_barrier(timeout_s=max(30.0, self.input_timeout_s))
+            self.boot_barrier()
         self.device.state = DeviceState.RUNNING
         self._last_progress = self.clock()
         fds = link_fds(self.links)

@@ -22,6 +22,7 @@ import gc
 import os
 import sys
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 from bridge.runtime.node import NodeError
@@ -60,6 +61,21 @@ def warm_up(device: Device) -> None:
     fn = getattr(device, "warm_up", None)
     if callable(fn):
         fn()
+
+
+def process_age_s() -> float:
+    """Wall time since this process started, s (Linux /proc; 0 where that is not known).
+
+    What a node took to start (interpreter, imports, building its device): the boot
+    barrier scales with it (:meth:`bridge.runtime.node.NodeRuntime.boot_barrier`).
+    """
+    try:
+        stat = Path("/proc/self/stat").read_text()
+        start_ticks = int(stat.rsplit(")", 1)[1].split()[19])  # field 22, starttime, in clock ticks
+        uptime_s = float(Path("/proc/uptime").read_text().split()[0])
+        return max(0.0, uptime_s - start_ticks / os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError, IndexError):
+        return 0.0
 
 
 def set_rt_priority(priority: int, tid: int = 0) -> None:
