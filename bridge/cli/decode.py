@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import logging
 import sys
 import warnings
 from pathlib import Path
@@ -73,12 +74,38 @@ def _decode(args: argparse.Namespace) -> int:
     if args.format == "parquet" and args.output is None:
         return fail("--format parquet needs -o FILE")
     stats = DecodeStats()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always", McapTruncatedWarning)
-        code = _decode_to_output(args, harness, columns, bus_map, stats)
+    reader_log = _ReaderLog()
+    can_log = logging.getLogger("can")
+    can_log.addHandler(reader_log)
+    propagate, can_log.propagate = can_log.propagate, False  # python-can's readers log damaged lines
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", McapTruncatedWarning)
+            code = _decode_to_output(args, harness, columns, bus_map, stats)
+    finally:
+        can_log.removeHandler(reader_log)
+        can_log.propagate = propagate
     for w in caught:
         print(f"hilbridge decode: warning: {w.message}", file=sys.stderr)
+    if reader_log.count and code == 0:  # on a refusal its one line says enough
+        print(f"hilbridge decode: warning: the {args.file.suffix or 'log'} reader reported {reader_log.count} "
+              f"problems in the file (first: {reader_log.first}); the frames it could read were decoded",
+              file=sys.stderr)
     return code
+
+
+class _ReaderLog(logging.Handler):
+    """Counts what python-can's log readers log (a damaged ASC line each), keeping the first text."""
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.count = 0
+        self.first = ""
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.count += 1
+        if not self.first:
+            self.first = record.getMessage()[:200]
 
 
 def _decode_to_output(args: argparse.Namespace, harness: Harness, columns: list[Column],

@@ -12,8 +12,8 @@ import numpy as np
 
 from bridge.rig.hardware import Hardware, Role, load_hardware
 from bridge.runtime.node import NodeRuntime
-from bridge.runtime.results import EXIT_FAULT, json_text
 from bridge.runtime.os_rt import process_age_s
+from bridge.runtime.results import EXIT_FAULT, json_text
 from firmware_sim.base import ParamError
 
 
