@@ -133,6 +133,19 @@ def test_monitor_on_a_bus_that_cannot_open(capsys: pytest.CaptureFixture[str]) -
     assert "hilbridge hub" in line
 
 
+@pytest.mark.parametrize("arg", [["--duration", "nan"], ["--duration", "inf"], ["--refresh", "-1"]])
+def test_monitor_times_are_checked(capsys: pytest.CaptureFixture[str], arg: list[str]) -> None:
+    """``monitor --once --duration nan`` used to wait for ever."""
+    line = one_error_line(capsys, ["monitor", "-i", "virtual", "-c", "cli-errors", "--once", *arg])
+    assert f"{arg[0]} must be a time > 0 s" in line
+
+
+def test_host_link_port_out_of_range(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as info:  # argparse's own one-line usage error
+        main(["node", "pmac", "-i", "virtual", "-c", "x", "--host-link", "tcp", "--host-link-port", "99999"])
+    assert info.value.code == 2 and "port must be 0..65535" in capsys.readouterr().err
+
+
 def test_debug_shows_the_traceback(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--debug", *RUN, "--set", "daq.butter_order=1e308"]) == 2
     err = capsys.readouterr().err

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 import can
@@ -36,6 +37,9 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_monitor(args: argparse.Namespace) -> int:
     from bridge.diagnostics.monitor import MonitorState, run_monitor
 
+    for flag, value in (("--duration", args.duration), ("--window", args.window), ("--refresh", args.refresh)):
+        if value is not None and not (0 < value < math.inf):
+            return fail(f"{flag} must be a time > 0 s, got {value}")
     harness = harness_or_fail(args)
     if isinstance(harness, int):
         return harness

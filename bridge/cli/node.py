@@ -10,7 +10,7 @@ from pathlib import Path
 
 import can.cli
 
-from bridge.cli.common import add_param_args, fail
+from bridge.cli.common import add_param_args, fail, port_number
 from bridge.experiments.registry import EXPERIMENTS, experiment_rig
 from bridge.rig.config import parse_sets
 from bridge.runtime.os_rt import process_age_s
@@ -35,7 +35,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="pmac only: serve its PMAC-style ASCII host link on a pseudo-terminal (first stdout line "
                         "'pty: /dev/pts/N') and/or loopback TCP ('tcp: 127.0.0.1:N'); sets pmac.autostart=false "
                         "and pmac.hold_after_end=true unless given with --set (docs/pmac-host-link.md)")
-    p.add_argument("--host-link-port", type=int, default=0, metavar="N",
+    p.add_argument("--host-link-port", type=port_number, default=0, metavar="N",
                    help="TCP port of the host link (default 0: any free port, printed)")
     p.add_argument("--host-link-pace", type=float, default=1.0, metavar="X",
                    help="with --host-link: at most X simulated seconds per wall second (default 1 = real time; "
