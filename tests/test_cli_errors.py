@@ -146,6 +146,14 @@ def test_host_link_port_out_of_range(capsys: pytest.CaptureFixture[str]) -> None
     assert info.value.code == 2 and "port must be 0..65535" in capsys.readouterr().err
 
 
+def test_sweep_of_a_billion_runs_is_refused(capsys: pytest.CaptureFixture[str], tmp_path: Path) -> None:
+    """It used to build the run list and never return."""
+    code = main(["sweep", "linear-groove", "--grid", "daq.butter_order=2,3", "--seeds", "1000000000",
+                 "--out", str(tmp_path / "s"), "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "2,000,000,000 runs" in err and len(err.strip().splitlines()) == 1, err
+
+
 def test_debug_shows_the_traceback(capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["--debug", *RUN, "--set", "daq.butter_order=1e308"]) == 2
     err = capsys.readouterr().err

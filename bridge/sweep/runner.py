@@ -59,6 +59,10 @@ INSTALL_HINT = "pip install hilbridge[sweep]"
 Row = dict[str, Any]
 
 
+#: Most runs one sweep may hold: its table and run list are built up front (memory).
+MAX_RUNS = 1_000_000
+
+
 class SweepError(HilbridgeError, ValueError):
     """A sweep that cannot start: bad grid, unknown key, out-of-range value, missing engine."""
 
@@ -188,6 +192,11 @@ def make_spec(
             raise SweepError(f"--grid {key} lists {', '.join(dupes)} more than once")
         axes.append(GridAxis(key, typed))
     typed_fixed = tuple((k, _validate(probe, k, v, "--set")) for k, v in fixed.items())
+    runs = math.prod(len(a.values) for a in axes) * seeds
+    if runs > MAX_RUNS:
+        raise SweepError(f"this sweep is {runs:,} runs ({' x '.join(str(len(a.values)) for a in axes)} grid points "
+                         f"x {seeds:,} seeds); a sweep holds at most {MAX_RUNS:,}: split it into several --out "
+                         "directories")
     return SweepSpec(experiment, tuple(axes), compensation, typed_fixed, seeds, duration_s, record)
 
 
