@@ -325,16 +325,17 @@ def test_the_token_is_checked_in_constant_form_and_never_echoed() -> None:
         good.close()
 
 
-def test_only_addresses_in_allow_are_admitted() -> None:
+def test_only_addresses_in_allow_are_admitted(caplog: pytest.LogCaptureFixture) -> None:
     with HubServer(port=0, allow=["127.0.0.2/32"]) as hub:
         inside = RawClient(hub.port, source="127.0.0.2")
         inside.send(b"< echo >")
         assert inside.reply() == b"< echo >"
         outside = RawClient(hub.port, greeted=False)  # from 127.0.0.1
-        assert b"its address is not in --allow (127.0.0.2/32); closing" in outside.reply()
+        assert b"hub: its address is not in --allow; closing" in outside.reply()
         assert outside.is_closed_by_hub()
         assert hub.connections() == 1
         inside.close()
+    assert "refused 127.0.0.1:" in caplog.text and "not in --allow (127.0.0.2/32)" in caplog.text
 
 
 def test_allow_rejects_what_is_not_a_network() -> None:

@@ -313,9 +313,10 @@ class _Client(asyncio.Protocol):
         self.transport = transport
         hub = self.hub
         peer = transport.get_extra_info("peername")
-        self.peer = f"{peer[0]}:{peer[1]}" if isinstance(peer, tuple) else str(peer)
+        self.peer = format_address(str(peer[0]), peer[1]) if isinstance(peer, tuple) else str(peer)
         if not hub.allowed(peer):
-            self._refuse(f"its address is not in --allow ({', '.join(map(str, hub.allow))})")
+            # the log names the networks; the reply does not tell an outsider what they are
+            self._refuse("its address is not in --allow", f" ({' '.join(map(str, hub.allow))})")
             return
         if len(hub.clients) >= hub.max_clients:
             if not hub.idle:
@@ -361,12 +362,12 @@ class _Client(asyncio.Protocol):
         self._flush_backlog()
 
     # -- admission -----------------------------------------------------------------------
-    def _refuse(self, reason: str) -> None:
+    def _refuse(self, reason: str, detail: str = "") -> None:
         """Turn a new connection away with one error reply (not admitted, not greeted)."""
         assert self.transport is not None
         self.closing = True
         self.close_reason = f"refused: {reason}"
-        self.hub.log_refuse.log(logging.WARNING, "hub: refused %s: %s", self.peer, reason)
+        self.hub.log_refuse.log(logging.WARNING, "hub: refused %s: %s%s", self.peer, reason, detail)
         self.hub.record_disconnect(self.peer, None, self.close_reason)
         self.transport.write(error_reply(timestamp(time.time_ns() // 1000), reason.encode() + b"; closing"))
         self._close_transport()
