@@ -12,9 +12,14 @@ an external device share one process (``hilbridge node pmac,machine --realtime``
   the real interface of that bus (hub, socketcan, slcan, any python-can interface); frames
   arriving on an uplink are handed to every member on that bus (:meth:`LocalFabric.pump`);
 * one loop (:class:`RealtimeGroup`) sleeps until the earliest member deadline, reads the
-  uplinks once, then runs every member whose deadline has come, in data-flow order, so a
-  member sees in the same wake-up what the one before it just produced. Uplink frames of one
-  wake-up leave in one write per interface.
+  uplinks, then runs the members whose deadline has come, the most urgent first (the PMAC,
+  then the DAQ, then the machine: :data:`bridge.runtime.os_rt.DEFAULT_PRIORITIES`). A cycle
+  cannot be interrupted, so a member is not started when a more urgent one's deadline falls
+  within its expected work (the decaying peak of its recent cycles): the loop waits for that
+  deadline and runs the urgent one first, unless the deferred one is already half a cycle late.
+  The PMAC's loop so keeps its own punctuality although it shares the process; a deferred
+  member's cycle starts later (its next one catches up: latest-value inputs). A member sees at once what the one before it produced; its uplink
+  frames leave in one write per interface when its cycle ends.
 
 Each member is an ordinary :class:`~bridge.runtime.realtime.RealtimeRuntime` (its own cycle,
 latest-value inputs, heartbeat watch, statistics); the group adds only the scheduling and
@@ -33,6 +38,7 @@ import can
 
 from bridge.runtime.node import NodeError
 from bridge.runtime.os_rt import (
+    DEFAULT_PRIORITIES,
     RtSetup,
     collect_young,
     quiet_gc,
@@ -218,11 +224,14 @@ class RealtimeGroup:
         if not nodes:
             raise NodeError("a co-located group needs at least one device")
         self.nodes = [n for n in dataflow_order(list(nodes), harness) if isinstance(n, RealtimeRuntime)]
+        if len(self.nodes) != len(nodes):
+            raise NodeError("every member of a co-located group must be a RealtimeRuntime")
         self.fabric = fabric
         self.spin_ns = spin_ns
         self._clock_ns = clock_ns
         self.os_setup: RtSetup | None = None
         self.wakes = 0
+        self.deferred = 0  # cycles started later so that a more urgent member's came first
         self.loop_cpu_s = 0.0
         self.loop_wall_s = 0.0
 
@@ -262,27 +271,40 @@ class RealtimeGroup:
         now = clock()
         for n in self.nodes:
             n.start(now)
-        active = list(self.nodes)
+        # most urgent first; each member's expected work: the decaying peak of its cycles (ns)
+        active = sorted(self.nodes, key=lambda n: -DEFAULT_PRIORITIES.get(n.name, 0))
+        expected = {n.name: 0 for n in active}
         fabric = self.fabric
         cpu0, wall0 = time.process_time(), now
         try:
             while active:
                 self._wait_until(min(n.next_deadline_ns for n in active))
                 self.wakes += 1
-                fabric.begin_batch()
-                try:
+                while active:
+                    now = clock()
+                    due = next((n for n in active if n.next_deadline_ns <= now), None)
+                    if due is None:
+                        break
+                    # A cycle runs to its end: do not start one that would delay a more urgent
+                    # member, unless this one is already half a cycle late (it is never starved).
+                    finish = now + expected[due.name]
+                    urgent = [m.next_deadline_ns for m in active[: active.index(due)] if m.next_deadline_ns < finish]
+                    if urgent and now - due.next_deadline_ns < due.cycle_ns // 2:
+                        self.deferred += 1
+                        self._wait_until(min(urgent))
+                        continue
+                    wake = clock()  # the cycle's own start: reading the uplinks is part of its work
                     fabric.pump()
-                    for n in list(active):
-                        now = clock()
-                        if n.next_deadline_ns > now:
-                            continue
-                        n.cycle(now)
-                        if n.should_stop():
-                            n.stop(clock())
-                            fabric.close(n.name)
-                            active.remove(n)
-                finally:
-                    fabric.end_batch()
+                    fabric.begin_batch()
+                    try:
+                        due.cycle(wake)
+                    finally:
+                        fabric.end_batch()
+                    expected[due.name] = max(due.last_work_ns, expected[due.name] * 63 // 64)
+                    if due.should_stop():
+                        due.stop(clock())
+                        fabric.close(due.name)
+                        active.remove(due)
                 collect_young()
                 if progress is not None:
                     progress(max(n.t_done_ns for n in self.nodes))
@@ -295,5 +317,5 @@ class RealtimeGroup:
 
     def stats(self) -> dict[str, Any]:
         """The group's own figures (each member's are in its ``realtime_stats``)."""
-        return {**self.fabric.stats(), "wakes": self.wakes,
+        return {**self.fabric.stats(), "wakes": self.wakes, "deferred": self.deferred,
                 "cpu_percent": round(100 * self.loop_cpu_s / self.loop_wall_s, 1) if self.loop_wall_s else None}

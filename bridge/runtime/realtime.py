@@ -202,6 +202,7 @@ class RealtimeRuntime(NodeRuntime):
         self.skipped_deadlines = 0
         self.late_start_ns = 0
         self.cycles = 0
+        self.last_work_ns = 0  # the work of the latest cycle (ns)
         # links
         self.error_frames: dict[str, Counter[str]] = {}
         self.bus_off: Counter[str] = Counter()
@@ -482,7 +483,8 @@ class RealtimeRuntime(NodeRuntime):
         finally:
             self._end_batch()
         done = clock()
-        self._work.append(done - wake_ns)
+        self.last_work_ns = done - wake_ns
+        self._work.append(self.last_work_ns)
         if done > epoch + (k_now + 1) * cycle:
             self.overruns += 1
         self.cycles += 1
