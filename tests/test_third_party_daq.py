@@ -3,18 +3,23 @@
 tests/third_party/daq_standin.py (its own process, no import of protocols/firmware_sim/bridge)
 plays the DAQ against the emulated PMAC and machine in real time, once on the hub (interface
 ``hilbridge``) and once through the emulated SLCAN adapter with python-can's stock ``slcan``
-interface. The rig config marks the DAQ ``external``, so the orchestrator does not start it;
-the PMAC's logs (``hilbridge node pmac --out DIR``) must show the predictions it sent.
+interface. The rig config marks the DAQ ``external``, so the orchestrator does not start it and
+runs the emulated rest co-located (PMAC and machine in one process on in-process buses, only
+the DAQ's wires on the hub: bridge/runtime/colocated.py); the PMAC's logs must show the
+predictions the stand-in sent, and the run must end without a fault.
 """
 
 from __future__ import annotations
 
 import ast
+import contextlib
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
 
+import can
 import numpy as np
 import pytest
 
@@ -47,12 +52,27 @@ def _run(rig: Rig, hub_port: int, sensor: str, control: str, tmp_path: Path) -> 
     standin = subprocess.Popen([sys.executable, str(STANDIN), "--dbc", str(dbc), "--sensor", sensor,
                                 "--control", control, "--out", str(out_json), "--duration-s", "120"],
                                stdout=subprocess.PIPE, stderr=(tmp_path / "standin.stderr").open("w"), text=True)
+    # A real DAQ has a processor of its own; on a shared test machine the stand-in gets the next
+    # best thing where permitted, a real-time priority below the rig's (bridge.runtime.os_rt).
+    with contextlib.suppress(PermissionError, AttributeError):
+        os.sched_setscheduler(standin.pid, os.SCHED_FIFO, os.sched_param(30))
     try:
         assert standin.stdout is not None
         line = standin.stdout.readline()  # it is on the bus: its buses are open
         assert line.strip() == "ready", (tmp_path / "standin.stderr").read_text()
-        out = run_rig(rig, Transport.HUB, hub_address=("127.0.0.1", hub_port), hardware=EXTERNAL_DAQ,
-                      realtime=RealtimeOptions(heartbeat_misses=10), workdir=tmp_path / "run")
+        # what crosses the hub: a listener on the sensor channel sees every frame sent there
+        spy = can.Bus(interface="hilbridge", channel="sensor", port=hub_port, fd=True)
+        try:
+            out = run_rig(rig, Transport.HUB, hub_address=("127.0.0.1", hub_port), hardware=EXTERNAL_DAQ,
+                          realtime=RealtimeOptions(heartbeat_misses=10), workdir=tmp_path / "run")
+            seen = set()
+            msg = spy.recv(0.5)
+            while msg is not None:
+                seen.add(msg.arbitration_id)
+                msg = spy.recv(0.0)
+        finally:
+            spy.shutdown()
+        out.info["sensor_ids_on_the_hub"] = seen
         assert standin.wait(60) == 0, (tmp_path / "standin.stderr").read_text()
     finally:
         if standin.poll() is None:
@@ -60,8 +80,18 @@ def _run(rig: Rig, hub_port: int, sensor: str, control: str, tmp_path: Path) -> 
     return out, json.loads(out_json.read_text())
 
 
-def _check(out: RunOutput, stats: dict) -> None:
+def _check(out: RunOutput, stats: dict, rig: Rig, run_dir: Path) -> None:
     assert "daq" not in out.logs  # external: not started by the orchestrator
+    # the emulated rest ran co-located: one process, the PMAC-machine wires never on the hub
+    assert (run_dir / "pmac+machine.stderr").exists() and not (run_dir / "pmac.stderr").exists()
+    assert "co-located" in (run_dir / "pmac+machine.stderr").read_text()
+    on_hub = out.info["sensor_ids_on_the_hub"]
+    assert rig.harness.wire("encoder").can_id not in on_hub  # machine -> pmac only: in-process
+    assert {rig.harness.wire("force").can_id, rig.harness.wire("daq_out").can_id} <= on_hub  # to / from the DAQ
+    assert out.faults() == []  # it held real time: no heartbeat lost, no following error
+    for node in ("pmac", "machine"):
+        os_ = out.stats[node]["realtime"]["os"]
+        assert os_ is not None and os_["gc"]  # what the process got of SCHED_FIFO etc. is reported
     assert stats["stop"] in ("STOP", "ABORT", "pmac STOPPED", "pmac FAULT")  # it heard the run end
     assert stats["force_frames"] > 100 and stats["daq_out_frames"] == stats["force_frames"]
     link = out.stats["pmac"]["realtime"]["links"]["daq_out"]
@@ -87,7 +117,7 @@ def test_third_party_daq_over_the_hub_in_real_time(tmp_path: Path) -> None:
     with HubServer(port=0) as hub:
         out, stats = _run(rig, hub.port, f"interface=hilbridge,channel=sensor,port={hub.port},fd=true",
                           f"interface=hilbridge,channel=control,port={hub.port}", tmp_path)
-    _check(out, stats)
+    _check(out, stats, rig, tmp_path / "run")
 
 
 @pytest.mark.slow
@@ -116,7 +146,7 @@ def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(t
             adapters.communicate("", timeout=10)  # closing its stdin stops it
     assert stats["rate_hz"] == 2500.0  # read from the DBC of this rig
     assert daq_out.rate_hz == 2500.0
-    _check(out, stats)
+    _check(out, stats, rig, tmp_path / "run")
 
 
 #: Two emulated CANables in their own process, one per bus. The hub side of each passes only

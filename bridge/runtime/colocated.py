@@ -230,7 +230,7 @@ class RealtimeGroup:
         self.spin_ns = spin_ns
         self._clock_ns = clock_ns
         self.os_setup: RtSetup | None = None
-        self.wakes = 0
+        self.wakes = 0  # times the loop waited for a deadline
         self.deferred = 0  # cycles started later so that a more urgent member's came first
         self.loop_cpu_s = 0.0
         self.loop_wall_s = 0.0
@@ -247,6 +247,8 @@ class RealtimeGroup:
     def _wait_until(self, deadline_ns: int) -> None:
         clock = self._clock_ns
         left = deadline_ns - clock()
+        if left > 0:
+            self.wakes += 1
         if left > self.spin_ns:
             time.sleep((left - self.spin_ns) / 1e9)
         while clock() < deadline_ns:
@@ -279,7 +281,6 @@ class RealtimeGroup:
         try:
             while active:
                 self._wait_until(min(n.next_deadline_ns for n in active))
-                self.wakes += 1
                 while active:
                     now = clock()
                     due = next((n for n in active if n.next_deadline_ns <= now), None)
