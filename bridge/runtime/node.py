@@ -170,6 +170,9 @@ class NodeRuntime(Inputs, Outputs):
         self.faults: list[tuple[str, Fault]] = []
         #: Events applied after their instant had passed (real time only; 0 in virtual time).
         self.late_events = 0
+        #: CPU and wall seconds of :meth:`run`'s loop (one node per process; 0 otherwise).
+        self.loop_cpu_s = 0.0
+        self.loop_wall_s = 0.0
         self._hb_period_ns = round(1e9 / heartbeat_hz)
         self._next_hb_ns = 0
         self._hb_counter = 0
@@ -730,24 +733,62 @@ class NodeRuntime(Inputs, Outputs):
             self.boot_barrier(timeout_s=max(30.0, self.input_timeout_s))
         self.device.state = DeviceState.RUNNING
         self._last_progress = self.clock()
-        fds = link_fds(self.links)
+        cpu0, wall0 = time.process_time(), time.perf_counter()
+        try:
+            if link_fds(self.links) is None:
+                self._run_polling(progress)
+            else:
+                self._run_selecting(progress)
+        finally:
+            self.loop_cpu_s = time.process_time() - cpu0
+            self.loop_wall_s = time.perf_counter() - wall0
+
+    def _run_polling(self, progress: Callable[[int], None] | None) -> None:
+        """Buses without descriptors: poll them all, block on the one that carries what we wait for."""
         while not self.finished:
             if self.poll():
                 if progress is not None:
                     progress(self.t_done_ns)
                 continue
-            # Starved: sleep until a frame arrives on any of our buses (select on their
-            # descriptors), or block on the bus that carries what we wait for.
-            if fds is not None:
-                try:
-                    readable = select.select(fds, [], [], 0.005)[0]
-                except (OSError, ValueError):  # a bus closed under us: its recv says why
-                    readable = fds
-                if readable:
-                    self._last_progress = self.clock()
-            else:
-                _, _, bus_name = self._horizon()
-                if self.drain(self._link_named(bus_name), timeout=0.005):
+            _, _, bus_name = self._horizon()
+            if self.drain(self._link_named(bus_name), timeout=0.005):
+                self._last_progress = self.clock()
+            self.check_timeout()
+
+    def _run_selecting(self, progress: Callable[[int], None] | None) -> None:
+        """One wake-up per batch of frames: advance as far as the inputs allow, then sleep in
+        ``select`` on every bus and read each readable one once (one system call; a bus that
+        holds more is readable again at once)."""
+        fds = link_fds(self.links)
+        assert fds is not None  # internal: chosen by run()
+        by_fd = dict(zip(fds, self.links, strict=True))
+        for link in self.links:
+            self.drain(link)  # what arrived during the barrier
+        while not self.finished:
+            self.run_soon_calls()
+            moved = self.advance_available()
+            if not moved:
+                moved = self._null_message()
+            if moved:
+                self._last_progress = self.clock()
+                if progress is not None:
+                    progress(self.t_done_ns)
+                continue
+            try:
+                readable = select.select(fds, [], [], 0.005)[0]
+            except (OSError, ValueError):  # a bus closed under us: its recv says why
+                readable = fds
+            for fd in readable:
+                link = by_fd[fd]
+                read_ready = getattr(link.bus, "drain_ready", None)
+                got = 0
+                if read_ready is not None:
+                    for msg in read_ready():
+                        got += 1
+                        self.receive(msg, link)
+                else:
+                    got = self.drain(link)
+                if got:
                     self._last_progress = self.clock()
             self.check_timeout()
 
@@ -787,6 +828,8 @@ class NodeRuntime(Inputs, Outputs):
             "frame_errors": len(self.frame_errors),
             "state": self.device.state.value,
             "faults": self.fault_report(),
+            "loop_cpu_s": round(self.loop_cpu_s, 4),
+            "loop_wall_s": round(self.loop_wall_s, 4),
             "inputs": {k: s.counts() for k, s in self.inputs.items()},
             "saturated_frames": {k: o.saturated for k, o in self.outputs.items()},
             "frames_by_bus": self.frames_by_bus(),

@@ -262,6 +262,36 @@ class HubBus(can.BusABC):
             if deadline is not None and time.monotonic() >= deadline:
                 return None, False
 
+    def drain_ready(self) -> list[can.Message]:
+        """Every frame this bus holds now, without waiting: the ones already parsed and one read
+        of the socket (one system call; if more is waiting, the socket stays readable).
+
+        The batch counterpart of ``recv(0)`` for a loop that waits in ``select`` on
+        :meth:`fileno`; the bus's filters apply as in ``recv``.
+        """
+        queue = self._queue
+        if self._error is None:
+            try:
+                chunk = self._sock.recv(_RECV_BYTES)
+            except (BlockingIOError, InterruptedError):
+                chunk = None
+            except OSError as exc:
+                raise can.CanOperationError(f"hilbridge: receive failed: {exc}") from exc
+            if chunk is not None:
+                if not chunk:
+                    if not queue:
+                        raise can.CanOperationError(f"hilbridge: the hub closed the connection ({self.channel_info})")
+                else:
+                    self._parse(chunk)
+        out = list(queue)
+        queue.clear()
+        if not out and self._error is not None:
+            err, self._error = self._error, None
+            raise err
+        if self.filters:
+            out = [m for m in out if self._matches_filters(m)]
+        return out
+
     # -- sending -----------------------------------------------------------------------
     def _format(self, msg: can.Message) -> bytes:
         data = bytes(msg.data)
