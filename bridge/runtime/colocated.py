@@ -280,10 +280,10 @@ class RealtimeGroup:
         cpu0, wall0 = time.process_time(), now
         try:
             while active:
-                self._wait_until(min(n.next_deadline_ns for n in active))
+                self._wait_until(min(n.ready_ns for n in active))
                 while active:
                     now = clock()
-                    due = next((n for n in active if n.next_deadline_ns <= now), None)
+                    due = next((n for n in active if n.ready_ns <= now), None)
                     if due is None:
                         break
                     # A cycle runs to its end: do not start one that would delay a more urgent

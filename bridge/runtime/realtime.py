@@ -90,6 +90,11 @@ MIN_CYCLE_NS = 1_000_000
 #: Sleep until this long before a deadline, then spin (ns): a sleep with 1 µs timer
 #: slack wakes within ~50 µs on an idle core of this VM.
 DEFAULT_SPIN_NS = 50_000
+#: After a cycle that ended past the next deadline, rest this fraction of a cycle before the
+#: next one: a node that cannot keep up never holds its core for good. (A SCHED_FIFO task
+#: that did would be throttled by the kernel, sched_rt_runtime_us: every real-time task on
+#: that core would then stall for tens of ms.)
+REST_FRACTION = 0.1
 #: A peer is lost after this many heartbeat periods of silence.
 HEARTBEAT_MISSES = 4
 #: After our link comes back, peers get this long to be heard again (ns).
@@ -203,6 +208,7 @@ class RealtimeRuntime(NodeRuntime):
         self.late_start_ns = 0
         self.cycles = 0
         self.last_work_ns = 0  # the work of the latest cycle (ns)
+        self._rest_until_ns = 0
         # links
         self.error_frames: dict[str, Counter[str]] = {}
         self.bus_off: Counter[str] = Counter()
@@ -459,6 +465,12 @@ class RealtimeRuntime(NodeRuntime):
         assert self.epoch_ns is not None  # internal: set before the loop starts
         return self.epoch_ns + self._k * self.cycle_ns
 
+    @property
+    def ready_ns(self) -> int:
+        """When the next cycle may start: its deadline, or later if the last one overran (the rest,
+        :data:`REST_FRACTION` of a cycle after it ended)."""
+        return max(self.next_deadline_ns, self._rest_until_ns)
+
     def cycle(self, wake_ns: int) -> None:
         """One cycle, woken at ``wake_ns`` (at or after :attr:`next_deadline_ns`): read what arrived,
         check links and heartbeats, apply due events, advance the device to the cycle's time, send.
@@ -486,7 +498,8 @@ class RealtimeRuntime(NodeRuntime):
         self.last_work_ns = done - wake_ns
         self._work.append(self.last_work_ns)
         if done > epoch + (k_now + 1) * cycle:
-            self.overruns += 1
+            self.overruns += 1  # and the loop rests before the next cycle
+            self._rest_until_ns = done + round(cycle * REST_FRACTION)
         self.cycles += 1
         self._k = k_now + 1
 
@@ -515,7 +528,7 @@ class RealtimeRuntime(NodeRuntime):
         ended = False
         try:
             while True:
-                self._wait_until(self.next_deadline_ns)
+                self._wait_until(self.ready_ns)
                 self.cycle(clock())
                 collect_young()  # in the slack after the cycle's work, never a full pass
                 if progress is not None:
