@@ -295,6 +295,11 @@ class CoupledCut:
         self.n_grid = self.grid_um.size
         self._grid_list: list[float] = self.grid_um.tolist()
         self._columns: dict[tuple[int, int], int] = {}
+        #: row offsets of the built columns by [flute, chip grid index], −1 where not built yet,
+        #: and the all-zero column's (−1 until built): the same facts as the column dict, as
+        #: arrays for :func:`firmware_sim.kernels.machine_anchors`
+        self.column_table = np.full((self.reach_um.size, 64), -1, dtype=np.int64)
+        self.zero_column_offset = -1
         #: solution columns (F_b, F_peak, depth) for (flute, chip) pairs, one below the other
         self.store = np.zeros((max_columns * self.n_grid, 3))
 
@@ -337,6 +342,9 @@ class CoupledCut:
                                           np.full(self.n_grid, flute))
             self.store[col:col + self.n_grid] = np.stack((f_b, f_pk, d_act), axis=-1)
             self._columns[key] = col
+            while chip_index >= self.column_table.shape[1]:
+                self.column_table = np.concatenate((self.column_table, np.full_like(self.column_table, -1)), axis=1)
+            self.column_table[flute, chip_index] = col
         return col
 
     def _zero_column(self) -> int:
@@ -348,7 +356,13 @@ class CoupledCut:
                 self.store = np.concatenate((self.store, np.zeros_like(self.store)))
             self.store[col:col + self.n_grid] = 0.0
             self._columns[key] = col
+            self.zero_column_offset = col
         return col
+
+    def build_column(self, flute: int, chip_index: int) -> int:
+        """Row offset of the solution column for (flute, chip grid index), built now if needed
+        (``flute`` −1: the all-zero column of a flute that does not touch)."""
+        return self._zero_column() if flute < 0 else self._column(flute, chip_index)
 
     def segment(self, chips_um: tuple[float, ...]) -> tuple[tuple[int, ...], tuple[int, ...], tuple[float, ...]]:
         """Interpolation plan for one set of flute chips: (low column offsets, high ones, weights).

@@ -349,6 +349,158 @@ def machine_chunk(
     return all_t, pos, d_nom, sol, force, turns, volts, counts, saturated
 
 
+@_compiled
+def _py_max(a: float, b: float) -> float:
+    """Python's ``max(a, b)`` for two floats: ``b`` only if ``b > a``."""
+    return b if b > a else a
+
+
+@_compiled
+def _py_min(a: float, b: float) -> float:
+    """Python's ``min(a, b)`` for two floats: ``b`` only if ``b < a``."""
+    return b if b < a else a
+
+
+@_compiled
+def _surface_one(x_um: float, x0_um: float, grid_um: float, surface: ArrayF) -> float:
+    """:meth:`firmware_sim.machine.Machine._surface_one`: height at one x, −1e9 off the work."""
+    fi = (x_um - x0_um) / grid_um
+    n = surface.shape[0]
+    if fi < 0.0 or fi > n - 1:
+        return -1e9
+    i0 = min(int(fi), n - 2)
+    w = fi - i0
+    return surface[i0] * (1.0 - w) + surface[i0 + 1] * w
+
+
+@_compiled
+def machine_anchors(
+    t_prev: int, row_i: ArrayI, row_f: ArrayF, row_chips: ArrayF, change_t: ArrayI, servo_v: ArrayF, t_now: int,
+    p_axis: ArrayF, k_axis: ArrayF, m_axis: ArrayF, rpm: float, offsets: ArrayF, chip_step: float,
+    column_table: ArrayI, zero_column: int,
+    x0_um: float, grid_um: float, surface: ArrayF, read_offset_um: float, cut_grid: ArrayF, store: ArrayF,
+    wave_mean: ArrayF, sqrt_step: float, max_depth_um: float,
+) -> tuple[ArrayI, ArrayF, ArrayF, int, int, int]:
+    """The hold intervals of a chunk: :meth:`firmware_sim.machine.Machine._new_anchors` (slide
+    state propagated to each servo change, the chips of its feed, their coupling plan, the
+    revolution-mean force, the acceleration), the same operations in Python's order.
+
+    Row 0 is the current anchor (``row_i``: start ns, low and high columns; ``row_f``: x, v, a,
+    chip weights; ``row_chips``), one more row per change at ``change_t`` with the servo volts
+    ``servo_v``. Rows that end before ``t_now`` are dropped (as ``_chunk`` does). Returns
+    ``(seg_i, seg_f, chips, missing_change, missing_flute, missing_chip)``: a change whose plan
+    needs a solution column not built yet stops the call with its index (and the flute, −1
+    for the zero column, and the chip grid index) for the caller to build it and call again;
+    ``missing_change`` is −1 when every row is done.
+    """
+    n_new = change_t.shape[0]
+    nf = offsets.shape[0]
+    seg_i = np.empty((n_new + 1, 1 + 2 * nf), dtype=np.int64)
+    seg_f = np.empty((n_new + 1, 9 + nf))
+    chips = np.empty((n_new + 1, nf))
+    seg_i[0] = row_i
+    seg_f[0] = row_f
+    chips[0] = row_chips
+    seg_i[0, 0] = t_prev
+    n_grid = cut_grid.shape[0]
+    n_depth = wave_mean.shape[0]
+    for m in range(n_new):
+        t_c = change_t[m]
+        h_s = (t_c - seg_i[m, 0]) * 1e-9
+        s = m + 1
+        seg_i[s, 0] = t_c
+        for c in range(3):  # _propagate
+            p = p_axis[c]
+            ph = p * h_s
+            if ph < 1e-4:
+                e1 = h_s * (1.0 - ph / 2.0 + ph * ph / 6.0)
+                e2 = h_s * h_s * (0.5 - ph / 6.0 + ph * ph / 24.0 - math.pow(ph, 3.0) / 120.0)
+            else:
+                e1 = -math.expm1(-ph) / p
+                e2 = (h_s - e1) / p
+            xi, vi, ai = seg_f[m, c], seg_f[m, 3 + c], seg_f[m, 6 + c]
+            seg_f[s, c] = xi + vi * e1 + ai * e2
+            seg_f[s, 3 + c] = vi * math.exp(-ph) + ai * e1
+        # _chips
+        rev_per_s = rpm / 60.0
+        if rev_per_s <= 0:
+            for j in range(nf):
+                chips[s, j] = -1.0
+        else:
+            ft = abs(seg_f[s, 3]) * 1e6 / (nf * rev_per_s)
+            if ft <= 0.0:
+                top = offsets[0]
+                for j in range(1, nf):
+                    top = _py_max(top, offsets[j])
+                for j in range(nf):
+                    chips[s, j] = 0.0 if offsets[j] >= top - 1e-12 else -1.0
+            else:
+                for j in range(nf):
+                    hj = 0.0
+                    for mm in range(1, nf + 1):
+                        v = mm * ft + (offsets[j] - offsets[(j - mm) % nf])
+                        hj = v if mm == 1 else _py_min(hj, v)
+                    chips[s, j] = hj if hj > 0.0 else -1.0
+        # CoupledCut.segment, from the built columns
+        for j in range(nf):
+            hj = chips[s, j]
+            if hj < 0:
+                if zero_column < 0:
+                    return seg_i, seg_f, chips, m, -1, -1
+                seg_i[s, 1 + j] = zero_column
+                seg_i[s, 1 + nf + j] = zero_column
+                seg_f[s, 9 + j] = 0.0
+                continue
+            fi = hj / chip_step
+            i0 = int(fi)
+            for ci in (i0, i0 + 1):
+                if ci >= column_table.shape[1] or column_table[j, ci] < 0:
+                    return seg_i, seg_f, chips, m, j, ci
+            seg_i[s, 1 + j] = column_table[j, i0]
+            seg_i[s, 1 + nf + j] = column_table[j, i0 + 1]
+            seg_f[s, 9 + j] = fi - i0
+        # _mean_force at the new position, with CoupledCut.lookup_one
+        x_um, z_um = seg_f[s, 0] * 1e6, seg_f[s, 2] * 1e6
+        d = _py_max(_surface_one(x_um - read_offset_um, x0_um, grid_um, surface),
+                    _surface_one(x_um + read_offset_um, x0_um, grid_um, surface)) - z_um
+        lo_i, hi_i = 0, n_grid  # bisect_right(grid, d) - 1
+        while lo_i < hi_i:
+            mid = (lo_i + hi_i) // 2
+            if d < cut_grid[mid]:
+                hi_i = mid
+            else:
+                lo_i = mid + 1
+        i = min(max(lo_i - 1, 0), n_grid - 2)
+        g0 = cut_grid[i]
+        wd = _py_min(_py_max((d - g0) / (cut_grid[i + 1] - g0), 0.0), 1.0)
+        tx = 0.0
+        ty = 0.0
+        tz = 0.0
+        for j in range(nf):
+            lo, hi, wc = seg_i[s, 1 + j], seg_i[s, 1 + nf + j], seg_f[s, 9 + j]
+            a = store[lo + i, 1] + (store[lo + i + 1, 1] - store[lo + i, 1]) * wd
+            b = store[hi + i, 1] + (store[hi + i + 1, 1] - store[hi + i, 1]) * wd
+            f_peak = a + (b - a) * wc
+            a = store[lo + i, 2] + (store[lo + i + 1, 2] - store[lo + i, 2]) * wd
+            b = store[hi + i, 2] + (store[hi + i + 1, 2] - store[hi + i, 2]) * wd
+            depth = a + (b - a) * wc
+            if f_peak <= 0.0:
+                continue
+            fd = math.sqrt(_py_min(_py_max(depth, 0.0), max_depth_um)) / sqrt_step
+            k = min(int(fd), n_depth - 2)
+            w = fd - k
+            tx += f_peak * (wave_mean[k, 0] * (1.0 - w) + wave_mean[k + 1, 0] * w)
+            ty += f_peak * (wave_mean[k, 1] * (1.0 - w) + wave_mean[k + 1, 1] * w)
+            tz += f_peak * (wave_mean[k, 2] * (1.0 - w) + wave_mean[k + 1, 2] * w)
+        seg_f[s, 6] = k_axis[0] * servo_v[m, 0] + tx / m_axis[0]
+        seg_f[s, 7] = k_axis[1] * servo_v[m, 1] + ty / m_axis[1]
+        seg_f[s, 8] = k_axis[2] * servo_v[m, 2] + tz / m_axis[2]
+    first = 0
+    while first < n_new and seg_i[first + 1, 0] <= t_now:
+        first += 1
+    return seg_i[first:].copy(), seg_f[first:].copy(), chips[first:].copy(), -1, 0, 0
+
+
 # --------------------------------------------------------------------------------------
 # the DAQ (firmware_sim.daq.Daq._run with the "old" capture on one normal channel)
 

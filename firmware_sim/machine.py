@@ -357,6 +357,8 @@ class Machine(Device):
         self._raw: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in ("tick_t", "force", "z_um", "d_nom", "turns",
                                                                 "slide_t", "slide_um")}
         self._servo_hist_t: list[int] = [0]
+        #: the compiled path's anchor as kernel rows (None: take it from the attributes above)
+        self._anchor_rows: tuple[npt.NDArray[np.int64], ArrayF, ArrayF] | None = None
         self._servo_hist_u: list[ArrayF] = [np.zeros(3)]
 
     def _build_surface(self, rng: np.random.Generator) -> None:
@@ -596,15 +598,15 @@ class Machine(Device):
 
     def _chunk(self, t1: int, inputs: Inputs, outputs: Outputs) -> None:
         """All ticks, tooth passes and encoder samples with t < ``t1``, vectorised."""
+        if self.use_kernel:
+            self._chunk_compiled(t1, inputs, outputs)
+            return
         segs = self._new_anchors(t1, inputs)
         while len(segs) > 1 and segs[1][0] <= self.t_ns:  # intervals that end before this chunk
             segs.pop(0)
         k0, k1 = self.next_tick, -(-t1 // self.tick_ns)
         j0, j1 = self.next_enc, -(-t1 // self.enc_period_ns)
         pass_t = self._pass_times(t1)
-        if self.use_kernel:
-            self._chunk_compiled(segs, k0, k1, j0, j1, pass_t, outputs)
-            return
         m_first = self.next_pass
         nt, ne, npass = k1 - k0, j1 - j0, len(pass_t)
         nc = nt + npass  # instants where the tool cuts: ticks, then passes
@@ -651,17 +653,68 @@ class Machine(Device):
             self._raw["slide_t"].append(all_t[nc:])
             self._raw["slide_um"].append(enc_um)
 
-    def _chunk_compiled(self, segs: list[Segment], k0: int, k1: int, j0: int, j1: int, pass_t: list[int],
-                        outputs: Outputs) -> None:
-        """:meth:`_chunk` after the hold intervals, in one call of :func:`firmware_sim.kernels.machine_chunk`
-        (the same arithmetic as the numpy path, bit for bit); the tooth passes stay in :meth:`_passes`."""
+    def _anchors_compiled(self, t1: int, inputs: Inputs) -> tuple[npt.NDArray[np.int64], ArrayF, ArrayF]:
+        """:meth:`_new_anchors` (and the trimming of :meth:`_chunk`) in
+        :func:`firmware_sim.kernels.machine_anchors`, bit for bit: the hold intervals as rows
+        ``seg_i`` [start ns, low columns, high columns], ``seg_f`` [x, v, a, chip weights] and
+        their chips. A solution column the kernel finds missing is built here and the call
+        repeated. The anchor is kept as its rows; ``anchor_x``/``_v``/``_a``/``_u`` follow them
+        (the plan, chips and mean force of the numpy path's anchor tuple are not kept).
+        """
+        ps, lat = self.servo_period_ns, self.servo_latency_ns
+        m0 = self.next_change
+        m1 = max(m0, -(-(t1 - lat) // ps))
+        rows = self._anchor_rows
+        if rows is None:  # the power-on anchor, from reset()
+            plan = self.anchor_plan
+            rows = (np.array((self.anchor_ns, *plan[0], *plan[1]), dtype=np.int64),
+                    np.array((*self.anchor_x.tolist(), *self.anchor_v.tolist(), *self.anchor_a.tolist(), *plan[2])),
+                    np.array(self.anchor_chips))
+        if m1 == m0:
+            change_t, servo, u_rows = _NO_CHANGES, _NO_SERVO, []
+        elif m1 - m0 == 1:  # the usual case: one servo change per chunk
+            t_c = m0 * ps + lat
+            u = inputs.at("servo", t_c)
+            change_t, servo, u_rows = np.array((t_c,), dtype=np.int64), u.reshape(1, 3), [u]
+        else:
+            change_t = np.arange(m0, m1, dtype=np.int64) * ps + lat
+            servo = inputs.sample("servo", change_t)
+            u_rows = list(servo)
+        cut, wv = self.cut, self.wave
+        while True:
+            seg_i, seg_f, chips, missing, flute, chip_index = kernels.machine_anchors(
+                self.anchor_ns, rows[0], rows[1], rows[2], change_t, servo, self.t_ns,
+                self.p_axis, self.k_axis, self.m_axis, self.rpm, self.offsets_um, cut.chip_step_um,
+                cut.column_table, cut.zero_column_offset, self.x0_um, self.grid_um, self.surface_um,
+                READ_OFFSET_UM, cut.grid_um, cut.store, wv.mean, wv.sqrt_step, wv.max_depth_um)
+            if missing < 0:
+                break
+            cut.build_column(flute, chip_index)  # then again: the kernel is pure until it completes
+        if u_rows:
+            self._anchor_rows = (seg_i[-1], seg_f[-1], chips[-1])
+            self.anchor_ns = int(seg_i[-1, 0])
+            self.anchor_x, self.anchor_v, self.anchor_a = seg_f[-1, 0:3], seg_f[-1, 3:6], seg_f[-1, 6:9]
+            self.anchor_u = u_rows[-1]
+            self._servo_hist_t.extend(change_t.tolist())
+            self._servo_hist_u.extend(u_rows)
+            self.next_change = m1
+        else:
+            self._anchor_rows = rows
+        return seg_i, seg_f, chips
+
+    def _chunk_compiled(self, t1: int, inputs: Inputs, outputs: Outputs) -> None:
+        """:meth:`_chunk` in two calls, :func:`firmware_sim.kernels.machine_anchors` and
+        :func:`firmware_sim.kernels.machine_chunk` (the same arithmetic as the numpy path, bit
+        for bit); the tooth passes stay in :meth:`_passes`."""
+        seg_i, seg_f, seg_chips = self._anchors_compiled(t1, inputs)
+        k0, k1 = self.next_tick, -(-t1 // self.tick_ns)
+        j0, j1 = self.next_enc, -(-t1 // self.enc_period_ns)
+        pass_t = self._pass_times(t1)
         nt, ne, npass = k1 - k0, j1 - j0, len(pass_t)
         nc = nt + npass
         first = (-k0) % self.oversample
         n_out = len(range(first, nt, self.oversample))
         noise = self.noise.take((n_out, 3)) if n_out and self.noise_rms_v > 0 else _NO_NOISE
-        seg_i = np.array([(s[0], *s[5][0], *s[5][1]) for s in segs], dtype=np.int64)
-        seg_f = np.array([(*s[1].tolist(), *s[2].tolist(), *s[3].tolist(), *s[5][2]) for s in segs])
         wv, cut = self.wave, self.cut
         (bxy, axy), (bz, az) = self.lc_filters
         all_t, pos, d_nom, sol, force, turns, volts, counts, sat = kernels.machine_chunk(
@@ -684,8 +737,8 @@ class Machine(Device):
                 outputs.emit("force", volts)
             self._log_ticks(tick_t, k0, force, pos[:nt, 2], d_nom[:nt], turns)
         if npass:
-            starts = [s[0] for s in segs]
-            chips = np.array([segs[_segment_of(starts, t)][6] for t in pass_t])
+            starts = seg_i[:, 0].tolist()
+            chips = seg_chips[[_segment_of(starts, t) for t in pass_t]]
             self._passes(all_t[nt:nc], m_first, pos[nt:nc], sol[nt:nc], chips)
         if ne:
             outputs.emit("encoder", counts)
@@ -910,6 +963,8 @@ def _segment_of(starts: list[int], t_ns: int) -> int:
 
 
 _NO_NOISE = np.zeros((0, 3))
+_NO_CHANGES = np.zeros(0, dtype=np.int64)
+_NO_SERVO = np.zeros((0, 3))
 _NO_PASSES = np.zeros(0, dtype=np.int64)
 
 #: Columns of Machine._pass_rows, in order.
