@@ -111,8 +111,27 @@ def _load() -> bool:
             g = globals()
             for name in _KERNELS:  # callees resolve these globals when their caller compiles
                 g[name] = numba.njit(cache=True, nogil=True, error_model="numpy")(g[name])
+            _warm()
         _state[0] = ok
     return bool(_state[0])
+
+
+def _warm() -> None:
+    """Call each device kernel once on empty blocks of the argument types the devices pass, so
+    that its code is loaded (or compiled) now, when the device is built, and not at its first
+    block: a real-time node must not stall for it after the shared epoch."""
+    f1, f2, f3 = np.zeros(1), np.zeros(2), np.zeros(3)
+    i0, i13 = np.zeros(0, dtype=np.int64), np.zeros((1, 3), dtype=np.int64)
+    g = globals()
+    g["machine_anchors"](0, np.zeros(3, dtype=np.int64), np.zeros(10), f1, i0, np.zeros((0, 3)), 0, f3, f3, f3,
+                         0.0, f1, 1.0, np.zeros((1, 1), dtype=np.int64), -1, 0.0, 1.0, f2, 40.0, f2,
+                         np.zeros((4, 3)), np.zeros((2, 3)), 1.0, 1.0)
+    g["machine_chunk"](0, 0, 1, i0, 0, 0, 1, i13, np.zeros((1, 10)), 1, f3, f3, f2, f2, 0.0, 1.0, 40.0,
+                       f2, f2, 1.0, np.zeros((4, 3)), 0.0, 0.0, 0, 1.0, f1, 1, np.zeros((1, 3)), 1.0, 0.0,
+                       f2, f2, np.zeros((1, 2)), f2, f2, np.zeros((1, 1)), 1, 1.0, f3, 0, 0, np.zeros((0, 3)),
+                       0.0, 1.0)
+    g["daq_block"](np.zeros((0, 3)), 1.0, -1.0, 1.0, 1.0, 2, np.zeros((3, 3)), f1, np.zeros(0), 2, 0.0, 0, 0,
+                   True, np.zeros((3, 3)), f1, np.zeros(0), 2, 1, 1.0, 1.0, 1.0, 1.0, 1.0, -1.0, 1.0, 1.0, f1)
 
 
 def available() -> bool:
