@@ -8,7 +8,11 @@ operations in the same order as the numpy path** of each device, so both give bi
 results: the numpy path stays the reference, and is what runs where numba is not installed
 or not wanted. ``tests/test_kernels.py`` checks the equality on whole runs.
 
-Which path (environment variable ``HILBRIDGE_KERNELS``, read once at import):
+Kernels: :func:`machine_anchors` and :func:`machine_chunk` (the machine's hold intervals and
+its ticks, passes and encoder samples), :func:`daq_block` (the DAQ chain of one block).
+
+Which path (environment variable ``HILBRIDGE_KERNELS``, read once, when the first device
+asks :func:`compiled`):
 
 * ``auto`` (default) — compiled if numba imports, else numpy;
 * ``numba`` — compiled (said on stderr, and numpy used, if numba is missing);
@@ -18,7 +22,10 @@ Rules the kernels keep so that they match numpy to the bit:
 
 * no fused multiply-add and no reassociation (numba's default: ``fastmath`` off);
 * sums in numpy's order (a reduction over a short, non-innermost axis adds the elements
-  one after the other to +0.0, so that −0.0 + −0.0 gives +0.0 as in numpy);
+  one after the other to +0.0, so that −0.0 + −0.0 gives +0.0 as in numpy; a contiguous
+  row is summed pairwise, :func:`_row_sum`);
+* Python's ``min``/``max``, ``bisect`` and ``math`` where the numpy path computes in Python
+  floats (the hold intervals);
 * ``np.interp`` as numpy computes it (the bracketing interval, the slope
   ``(f[j+1] − f[j])/(x[j+1] − x[j])``, then ``slope·(x − x[j]) + f[j]``);
 * ``np.maximum``/``np.minimum`` with numpy's NaN and signed-zero rule (``a`` wins ties);
@@ -27,9 +34,11 @@ Rules the kernels keep so that they match numpy to the bit:
 
 Compilation: numba caches the machine code next to this file (``__pycache__``), or in
 ``NUMBA_CACHE_DIR`` / the user's cache directory; a cache miss (first run, another CPU
-model, a changed kernel) costs ~5 s of compilation in the first process that uses the
-kernels, at their first call. Where no cache can be written (a read-only checkout and home, as in
-the CI's VM) the numpy path is taken, so no process compiles without keeping the result.
+model, a changed kernel) costs ~5–20 s of compilation, once, in the first process that builds
+a machine or a DAQ; a hit costs ~0.8 s (numba's import and first dispatch). Both happen while
+the device is built (:func:`_warm`), not in its first block. Where no cache can be written (a
+read-only checkout and home, as in the CI's VM) the numpy path is taken, so no process
+compiles without keeping the result.
 """
 
 from __future__ import annotations
