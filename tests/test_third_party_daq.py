@@ -1,10 +1,11 @@
 """A third-party device in the loop: a DAQ stand-in written with python-can + cantools + the DBC only.
 
-tests/third_party/daq_standin.py (its own process, no import of protocols/firmware_sim/bridge)
-plays the DAQ against the emulated PMAC and machine in real time, once on the hub (interface
-``hilbridge``) and once through the emulated SLCAN adapter with python-can's stock ``slcan``
-interface. The rig config marks the DAQ ``external``, so the orchestrator does not start it;
-the PMAC's logs (``hilbridge node pmac --out DIR``) must show the predictions it sent.
+This is the worked example of docs/testing-your-device.md. tests/third_party/daq_standin.py (its
+own process, no import of protocols/firmware_sim/bridge) plays the DAQ against the emulated PMAC
+and machine, which the ``hilbridge_rig`` fixture (the hilbridge pytest plugin) brings up in real
+time with the DAQ left out: once on the rig's bus as the fixture chooses it (vcan0 if it is up,
+else a hub), once through the emulated SLCAN adapter with python-can's stock ``slcan`` interface.
+The PMAC's logs must show the predictions the stand-in sent; the recording holds its frames.
 """
 
 from __future__ import annotations
@@ -18,18 +19,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from bridge.experiments.registry import experiment_rig
-from bridge.rig.config import Rig
-from bridge.rig.hardware import parse_hardware
-from bridge.rig.orchestrate import run_rig
-from bridge.runtime.realtime import RealtimeOptions
-from bridge.runtime.results import RunOutput
-from bridge.transports.busmap import Transport
-from bridge.transports.hub import HubServer
-from protocols.dbc import generate_dbc
+from bridge.experiments.run import ExperimentRun
+from bridge.recording.logfiles import open_log
+from bridge.testing import EmulatedRig
+from bridge.testing.pytest_plugin import RigFactory
 
 STANDIN = Path(__file__).resolve().parent / "third_party" / "daq_standin.py"
-EXTERNAL_DAQ = parse_hardware({"daq": "external"})
 
 
 def test_the_standin_imports_nothing_of_the_project() -> None:
@@ -40,27 +35,31 @@ def test_the_standin_imports_nothing_of_the_project() -> None:
     assert {"can", "cantools"} <= modules
 
 
-def _run(rig: Rig, hub_port: int, sensor: str, control: str, tmp_path: Path) -> tuple[RunOutput, dict]:
-    dbc = tmp_path / "rig.dbc"
-    dbc.write_text(generate_dbc(rig.harness))  # what `hilbridge dbc` publishes for this rig
-    out_json = tmp_path / "standin.json"
-    standin = subprocess.Popen([sys.executable, str(STANDIN), "--dbc", str(dbc), "--sensor", sensor,
+def test_the_plugin_is_installed(pytestconfig: pytest.Config) -> None:
+    assert pytestconfig.pluginmanager.has_plugin("hilbridge")  # the pytest11 entry point
+
+
+def _run(rig: EmulatedRig, sensor: str, control: str) -> tuple[ExperimentRun, dict]:
+    """Start the stand-in on ``sensor``/``control`` (python-can bus specs), then the rig; wait for both."""
+    out_json = rig.workdir / "standin.json"
+    err = rig.workdir / "standin.stderr"
+    standin = subprocess.Popen([sys.executable, str(STANDIN), "--dbc", str(rig.dbc), "--sensor", sensor,
                                 "--control", control, "--out", str(out_json), "--duration-s", "120"],
-                               stdout=subprocess.PIPE, stderr=(tmp_path / "standin.stderr").open("w"), text=True)
+                               stdout=subprocess.PIPE, stderr=err.open("w"), text=True)
     try:
         assert standin.stdout is not None
         line = standin.stdout.readline()  # it is on the bus: its buses are open
-        assert line.strip() == "ready", (tmp_path / "standin.stderr").read_text()
-        out = run_rig(rig, Transport.HUB, hub_address=("127.0.0.1", hub_port), hardware=EXTERNAL_DAQ,
-                      realtime=RealtimeOptions(heartbeat_misses=10), workdir=tmp_path / "run")
-        assert standin.wait(60) == 0, (tmp_path / "standin.stderr").read_text()
+        assert line.strip() == "ready", err.read_text()
+        run = rig.run()
+        assert standin.wait(60) == 0, err.read_text()
     finally:
         if standin.poll() is None:
             standin.kill()
-    return out, json.loads(out_json.read_text())
+    return run, json.loads(out_json.read_text())
 
 
-def _check(out: RunOutput, stats: dict) -> None:
+def _check(rig: EmulatedRig, run: ExperimentRun, stats: dict) -> None:
+    out = run.output
     assert "daq" not in out.logs  # external: not started by the orchestrator
     assert stats["stop"] in ("STOP", "ABORT", "pmac STOPPED", "pmac FAULT")  # it heard the run end
     assert stats["force_frames"] > 100 and stats["daq_out_frames"] == stats["force_frames"]
@@ -78,43 +77,49 @@ def _check(out: RunOutput, stats: dict) -> None:
     k_n = 1.0 / (np.cos(np.radians(25.0)) ** 2 / 1_421_000.0 + np.sin(np.radians(25.0)) ** 2 / 98_930.0)
     late = pmac["loop_t_s"] > 0.3
     assert np.median(got[late]) >= 0.9 * np.median(np.abs(pmac["fz_n"][late])) / k_n * 1e6
+    # the summary of the run (the groove needs the PMAC's and the machine's logs, not the DAQ's)
+    assert run.summary["external"] == ["daq"] and run.summary["max_abs_error_um"] > 0
+    # the recording holds the stand-in's frames beside the rig's
+    daq_out = rig.rig.harness.wire("daq_out").can_id
+    assert rig.recording is not None
+    recorded = sum(1 for m in open_log(rig.recording) if m.arbitration_id == daq_out)
+    assert recorded >= 0.9 * stats["daq_out_frames"]
 
 
 @pytest.mark.slow
-def test_third_party_daq_over_the_hub_in_real_time(tmp_path: Path) -> None:
-    rig = experiment_rig("linear-groove", compensation="deflection", duration_s=1.0)
-    with HubServer(port=0) as hub:
-        out, stats = _run(rig, hub.port, f"interface=hilbridge,channel=sensor,port={hub.port},fd=true",
-                          f"interface=hilbridge,channel=control,port={hub.port}", tmp_path)
-    _check(out, stats)
+def test_third_party_daq_on_the_rig_fixture(hilbridge_rig: RigFactory) -> None:
+    rig = hilbridge_rig("linear-groove", device_under_test="daq", compensation="deflection", duration_s=1.0)
+    assert set(rig.buses) == {"sensor", "control"}
+    run, stats = _run(rig, rig.bus_spec("sensor"), rig.bus_spec("control"))
+    _check(rig, run, stats)
 
 
 @pytest.mark.slow
-def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(tmp_path: Path) -> None:
+def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(hilbridge_rig: RigFactory) -> None:
     # python-can's stock slcan client reads its port one byte per call: about 400 64-byte FD
     # frames/s here, so the sensor wires run at 2.5 kHz (250 force frames/s) for this test
-    rig = experiment_rig("linear-groove", compensation="deflection", duration_s=1.0,
-                         values={"machine.sample_hz": 2500.0, "daq.sample_hz": 2500.0, "link.frame_target_s": 0.004})
-    assert rig.harness.wire("force").samples_per_frame == 10
-    force, daq_out = rig.harness.wire("force"), rig.harness.wire("daq_out")
-    control_ids = [rig.harness.event(n).can_id for n in ("control", "conditions", "heartbeat_pmac")]
-    with HubServer(port=0) as hub:
-        adapters = subprocess.Popen([sys.executable, "-c", _ADAPTERS, str(hub.port), str(force.can_id),
-                                     ",".join(map(str, control_ids))], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, text=True)
-        try:
-            assert adapters.stdout is not None
-            ptys = dict(adapters.stdout.readline().split()[1:] for _ in range(2))
-            out, stats = _run(rig, hub.port,
-                              f"interface=slcan,channel={ptys['sensor']},sleep_after_open=0,"
-                              "bitrate=1000000,data_bitrate=5000000",
-                              f"interface=slcan,channel={ptys['control']},sleep_after_open=0,bitrate=1000000",
-                              tmp_path)
-        finally:
-            adapters.communicate("", timeout=10)  # closing its stdin stops it
+    rig = hilbridge_rig("linear-groove", device_under_test="daq", compensation="deflection", duration_s=1.0,
+                        transport="hub", settings={"machine.sample_hz": 2500.0, "daq.sample_hz": 2500.0,
+                                                   "link.frame_target_s": 0.004})
+    harness = rig.rig.harness
+    assert harness.wire("force").samples_per_frame == 10
+    force, daq_out = harness.wire("force"), harness.wire("daq_out")
+    control_ids = [harness.event(n).can_id for n in ("control", "conditions", "heartbeat_pmac")]
+    rig.bus_kwargs("sensor")  # starts the rig's hub
+    adapters = subprocess.Popen([sys.executable, "-c", _ADAPTERS, str(rig.hub_port), str(force.can_id),
+                                 ",".join(map(str, control_ids))], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+    try:
+        assert adapters.stdout is not None
+        ptys = dict(adapters.stdout.readline().split()[1:] for _ in range(2))
+        run, stats = _run(rig, f"interface=slcan,channel={ptys['sensor']},sleep_after_open=0,"
+                          "bitrate=1000000,data_bitrate=5000000",
+                          f"interface=slcan,channel={ptys['control']},sleep_after_open=0,bitrate=1000000")
+    finally:
+        adapters.communicate("", timeout=10)  # closing its stdin stops it
     assert stats["rate_hz"] == 2500.0  # read from the DBC of this rig
     assert daq_out.rate_hz == 2500.0
-    _check(out, stats)
+    _check(rig, run, stats)
 
 
 #: Two emulated CANables in their own process, one per bus. The hub side of each passes only

@@ -1,8 +1,9 @@
 """Measurements behind docs/daq.md: Butterworth cut-off, capture variants, DAQ sample rate.
 
 Run ``python tools/daq_capture_demo.py`` (about half a minute). It prints the markdown
-tables quoted in docs/daq.md and writes the figures ``docs/img/daq_cutoff.png`` and
-``docs/img/daq_capture.png``. Everything is seeded: the numbers are reproducible.
+tables quoted in docs/daq.md and writes the figures ``daq_cutoff.png`` and ``daq_capture.png``
+into ``out/daq/`` (``--out DIR``; ``--write-docs``: into docs/img, what a commit that updates the
+docs does). Everything is seeded: the numbers are reproducible.
 
 Signals: :func:`firmware_sim.dsp.synthetic_pulse_train_n`, two flutes with peaks 7 N and
 5 N (Fig. 12: −1…7 N, unequal flutes) at 10,000 rpm (tooth pass 333 Hz), half-sine pulses
@@ -14,6 +15,7 @@ workpiece, an assumption) simulated at 200 kHz, and white noise σ = 0.05 N.
 from __future__ import annotations
 
 import argparse
+import itertools
 import sys
 from pathlib import Path
 
@@ -25,6 +27,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
+from bridge.experiments.doc_tools import DocToolError, add_output_args, output_dir, progress  # noqa: E402
 from firmware_sim.base import Params  # noqa: E402
 from firmware_sim.daq import Daq  # noqa: E402
 from firmware_sim.dsp import SlidingMax, SosFilter, butter_lowpass_sos, synthetic_pulse_train_n  # noqa: E402
@@ -69,13 +72,13 @@ def captured_level(force_n: ArrayF, cutoff_hz: float, settle_s: float = 0.05) ->
     return float(y.mean() / TRUE_PEAK_N - 1.0), float((y.max() - y.min()) / TRUE_PEAK_N)
 
 
-def cutoff_study() -> tuple[dict[tuple[int, float, bool], float], int]:
+def cutoff_study(quiet: bool = False) -> tuple[dict[tuple[int, float, bool], float], int]:
     res: dict[tuple[int, float, bool], float] = {}
-    for duty in DUTIES:
-        for resonance in (False, True):
-            f = load_cell_force_n(0.3, duty, resonance, seed=7)
-            for fc in CUTOFFS_HZ:
-                res[(fc, duty, resonance)] = captured_level(f, fc)[0]
+    cases = list(itertools.product(DUTIES, (False, True)))
+    for duty, resonance in progress(cases, "Butterworth cut-off study", len(cases), quiet=quiet, unit="case"):
+        f = load_cell_force_n(0.3, duty, resonance, seed=7)
+        for fc in CUTOFFS_HZ:
+            res[(fc, duty, resonance)] = captured_level(f, fc)[0]
     worst = {fc: max(abs(res[(fc, d, r)]) for d in DUTIES for r in (False, True)) for fc in CUTOFFS_HZ}
     best = min(worst, key=lambda fc: worst[fc])
     print("\n### Captured peak vs Butterworth cut-off (relative error of the mean captured level)\n")
@@ -161,14 +164,15 @@ def capture_study(plot_dir: Path | None) -> None:
     plt.close(fig)
 
 
-def rate_study() -> None:
+def rate_study(quiet: bool = False) -> None:
     dur = 0.4
     t = np.arange(round(dur * FS_HZ) + 50) / FS_HZ
     f = synthetic_pulse_train_n(t, RPM, PEAKS_N, 0.5, phase_rev=0.123)
     print("\n### Captured peak vs DAQ sample rate (improved capture, D = 0.5, clean, after 0.15 s)\n")
     print("| sample rate Hz | cut-off used Hz | samples/rev | captured mean | captured min |")
     print("|---|---|---|---|---|")
-    for fs in (752.0, 1000.0, 2273.0, 5000.0, 10_000.0):
+    rates = (752.0, 1000.0, 2273.0, 5000.0, 10_000.0)
+    for fs in progress(rates, "DAQ sample-rate study", len(rates), quiet=quiet, unit="rate"):
         lg, daq = run_daq(f, fs, {"daq.capture": "improved"}, dur)
         s = lg["daq_t_s"] >= 0.15
         c = lg["daq_captured_n"][s]
@@ -202,16 +206,20 @@ def cutoff_plot(res: dict[tuple[int, float, bool], float], best: int, plot_dir: 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--no-plots", action="store_true", help="print the tables only")
-    ap.add_argument("--out", type=Path, default=REPO / "docs" / "img", help="directory of the figures")
+    add_output_args(ap, "daq")
     args = ap.parse_args(argv)
-    plot_dir = None if args.no_plots else args.out
-    if plot_dir is not None:
-        plot_dir.mkdir(parents=True, exist_ok=True)
-    res, best = cutoff_study()
+    try:
+        plot_dir = None if args.no_plots else output_dir(args)
+    except DocToolError as exc:
+        print(f"daq_capture_demo: error: {exc}", file=sys.stderr)
+        return 2
+    res, best = cutoff_study(args.quiet)
     if plot_dir is not None:
         cutoff_plot(res, best, plot_dir)
     capture_study(plot_dir)
-    rate_study()
+    rate_study(args.quiet)
+    if plot_dir is not None:
+        print(f"\nfigures in {plot_dir}", file=sys.stderr)
     return 0
 
 

@@ -5,8 +5,12 @@ from __future__ import annotations
 import argparse
 import sys
 import warnings
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TextIO
+
+import can
+from tqdm import tqdm
 
 from bridge.cli.common import config_arg, fail, harness_or_fail
 from bridge.recording.logfiles import (
@@ -39,6 +43,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "a bus is that bus; others are looked up by ID)")
     c.add_argument("--strict", action="store_true", help="stop at the first frame that does not decode")
     c.add_argument("--list-signals", action="store_true", help="list the column names and units, then exit")
+    c.add_argument("--quiet", action="store_true", help="no progress (shown on a terminal's stderr otherwise)")
     c.set_defaults(func=cmd_decode)
 
 
@@ -85,7 +90,7 @@ def _decode_to_output(args: argparse.Namespace, harness: Harness, columns: list[
     from bridge.recording.mcap_io import McapFormatError
 
     try:
-        messages = open_log(args.file, args.input_format)
+        messages = _counted(open_log(args.file, args.input_format), args.file.name, args.quiet)
         rows = decode_rows(messages, harness, columns, bus_map=bus_map, strict=args.strict, stats=stats)
         if args.format == "parquet":
             write_parquet(rows, columns, args.output)
@@ -106,6 +111,26 @@ def _decode_to_output(args: argparse.Namespace, harness: Harness, columns: list[
         print(f"hilbridge decode: skipped {sum(stats.skipped.values())} frames: {detail}", file=sys.stderr)
     print(f"hilbridge decode: {stats.frames} frames -> {stats.rows} rows", file=sys.stderr)
     return 0
+
+
+#: Frames between two updates of the progress count (keeps its cost out of the decode loop).
+_PROGRESS_EVERY = 4096
+
+
+def _counted(messages: Iterable[can.Message], name: str, quiet: bool) -> Iterator[can.Message]:
+    """``messages``, counting them on stderr as they are decoded (only on a terminal, not with ``--quiet``)."""
+    bar = tqdm(desc=f"decode {name}", unit=" frames", unit_scale=True, file=sys.stderr, mininterval=0.5,
+               disable=True if quiet else None)  # None: only when stderr is a terminal
+    n = 0
+    try:
+        for msg in messages:
+            yield msg
+            n += 1
+            if n % _PROGRESS_EVERY == 0:
+                bar.update(_PROGRESS_EVERY)
+        bar.update(n % _PROGRESS_EVERY)
+    finally:
+        bar.close()
 
 
 def _split_pair(item: str, flag: str) -> tuple[str, str]:

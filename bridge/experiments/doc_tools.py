@@ -52,6 +52,7 @@ def output_dir(args: argparse.Namespace) -> Path:
     return out
 
 
-def progress(items: Iterable[T], desc: str, total: int | None = None, *, quiet: bool = False) -> Iterator[T]:
+def progress(items: Iterable[T], desc: str, total: int | None = None, *, quiet: bool = False,
+             unit: str = "run") -> Iterator[T]:
     """``items`` with a progress bar on stderr (one step per item)."""
-    yield from tqdm(items, desc=desc, total=total, unit="run", file=sys.stderr, disable=quiet)
+    yield from tqdm(items, desc=desc, total=total, unit=unit, file=sys.stderr, disable=quiet)

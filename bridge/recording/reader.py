@@ -184,9 +184,13 @@ def load_recording(path: str | os.PathLike[str], specs: Mapping[str, RigSpec]) -
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
         raise RecordingError(f"{p}: the attachment rig.toml is not valid TOML ({exc})") from exc
     rig = make_rig(specs[experiment], values=values, experiment=experiment)
+    summary = json.loads(atts["summary.json"]) if "summary.json" in atts else None
+    # a device played by real hardware (the summary's "external") has no logs to miss
+    external = set(summary.get("external", ())) if isinstance(summary, dict) else set()
+    nodes = [n for n in rig.spec.devices if n not in external]
     missing: list[str] = []
     logs: dict[str, dict[str, npt.NDArray[Any]]] = {}
-    for node in rig.spec.devices:
+    for node in nodes:
         blob = atts.get(f"{LOGS_PREFIX}{node}{LOGS_SUFFIX}")
         if blob is None:
             missing.append(f"logs of {node}")
@@ -197,11 +201,10 @@ def load_recording(path: str | os.PathLike[str], specs: Mapping[str, RigSpec]) -
         info = json.loads(atts["run.json"])
     else:
         missing.append("run statistics (run.json)")
-    summary = json.loads(atts["summary.json"]) if "summary.json" in atts else None
     if summary is None:
         missing.append("summary (summary.json)")
     run = None
-    if len(logs) == len(rig.spec.devices) and info is not None:
+    if len(logs) == len(nodes) and info is not None:
         run = RunOutput(Transport(info["transport"]), logs, info["stats"], float(info["wall_time_s"]),
                         float(info["sim_time_s"]), frames={k: int(v) for k, v in info["frames"].items()})
     return Recording(p, experiment, rig, run, summary, meta, sorted(atts), complete, problem, missing)
