@@ -16,6 +16,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import can
+import cantools
 import numpy as np
 import pytest
 
@@ -120,6 +122,45 @@ def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(h
     assert stats["rate_hz"] == 2500.0  # read from the DBC of this rig
     assert daq_out.rate_hz == 2500.0
     _check(rig, run, stats)
+
+
+#: 1/k_n of the tool (eq. 3–4, Table 1 at 25°), m/N.
+COMPLIANCE_M_PER_N = np.cos(np.radians(25.0)) ** 2 / 1_421_000.0 + np.sin(np.radians(25.0)) ** 2 / 98_930.0
+
+
+def daq_step(force: dict[str, float], daq_out: cantools.database.Message) -> can.Message:
+    """A DAQ in six lines: each force sample's |F_z| / k_n as the prediction, same sample index."""
+    n = sum(1 for s in daq_out.signals if s.name.startswith("prediction_"))
+    values = {"index": force["index"]}
+    values |= {f"prediction_{j}": min(abs(force[f"fz_{j}"]) * COMPLIANCE_M_PER_N * 1e6, 99.0) for j in range(n)}
+    return can.Message(arbitration_id=daq_out.frame_id, data=daq_out.encode(values), is_fd=True, bitrate_switch=True,
+                       is_extended_id=daq_out.is_extended_frame)
+
+
+@pytest.mark.slow
+def test_your_own_device_in_the_test_s_thread(hilbridge_rig: RigFactory) -> None:
+    """The test of docs/testing-your-device.md, as it stands there (the device in this process:
+    no recording, whose listener would share this process's CPU with it)."""
+    rig = hilbridge_rig("linear-groove", device_under_test="daq", compensation="deflection", duration_s=1.0,
+                        record=False)
+    db = cantools.database.load_file(str(rig.dbc))
+    force, daq_out = db.get_message_by_name("force"), db.get_message_by_name("daq_out")
+    sent: list[float] = []
+    with can.Bus(**rig.bus_kwargs("sensor")) as sensor:
+        rig.start()
+        while rig.running:
+            msg = sensor.recv(0.01)
+            if msg is not None and msg.arbitration_id == force.frame_id:
+                reply = daq_step(force.decode(msg.data), daq_out)
+                sensor.send(reply)
+                sent.append(max(v for k, v in daq_out.decode(reply.data).items() if k.startswith("prediction")))
+    run = rig.wait()
+    assert run.summary["external"] == ["daq"] and len(sent) > 100
+    got = run.logs["pmac"]["daq_value_um"]  # what the PMAC's A/D read on the daq_out pin
+    assert got.max() > 0.05  # the cut had begun: predictions of a force arrived
+    # it read what was sent here: up to one 16-bit count, or less where its 2273 Hz A/D missed
+    # the frames of the very largest value
+    assert 0.5 * max(sent) <= got.max() <= max(sent) + 0.0031
 
 
 #: Two emulated CANables in their own process, one per bus. The hub side of each passes only
