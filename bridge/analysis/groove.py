@@ -29,25 +29,24 @@ from bridge.analysis.hashing import logs_hash, sha256_of_arrays
 from bridge.rig.config import Rig
 from bridge.runtime.node import TRAFFIC_WINDOW_NS
 from bridge.runtime.results import RunOutput
+from firmware_sim.base import ArrayF
 from protocols.busload import bus_loads, frame_time_s
 from protocols.errors import HilbridgeError
-
-Arr = npt.NDArray[np.float64]
 
 
 @dataclass
 class RunData:
     """The arrays the report plots and the summary reduces."""
 
-    x_mm: Arr
-    desired_depth_um: Arr
-    measured_depth_um: Arr
-    error_um: Arr
-    encoder_depth_um: Arr
-    measured_deflection_um: Arr
-    forces: dict[str, tuple[Arr, Arr]] = field(default_factory=dict)
-    bus_load: dict[str, tuple[Arr, Arr]] = field(default_factory=dict)
-    predicted_deflection_um: tuple[Arr, Arr] | None = None
+    x_mm: ArrayF
+    desired_depth_um: ArrayF
+    measured_depth_um: ArrayF
+    error_um: ArrayF
+    encoder_depth_um: ArrayF
+    measured_deflection_um: ArrayF
+    forces: dict[str, tuple[ArrayF, ArrayF]] = field(default_factory=dict)
+    bus_load: dict[str, tuple[ArrayF, ArrayF]] = field(default_factory=dict)
+    predicted_deflection_um: tuple[ArrayF, ArrayF] | None = None
 
 
 class Named(Protocol):
@@ -61,7 +60,7 @@ class NoGroove(HilbridgeError, ValueError):
     """The run never cut a groove (a program without one, or it stopped before its groove step)."""
 
 
-def groove_window(pmac: Mapping[str, Arr]) -> tuple[int, int]:
+def groove_window(pmac: Mapping[str, ArrayF]) -> tuple[int, int]:
     """Index range of the PMAC loop log that was inside the groove step."""
     inside = np.flatnonzero(pmac["in_groove"] > 0.5)
     if inside.size == 0:
@@ -69,7 +68,7 @@ def groove_window(pmac: Mapping[str, Arr]) -> tuple[int, int]:
     return int(inside[0]), int(inside[-1]) + 1
 
 
-def measure_profile(rig: Rig, machine: Mapping[str, Arr], x_lo_mm: float, x_hi_mm: float) -> tuple[Arr, Arr]:
+def measure_profile(rig: Rig, machine: Mapping[str, ArrayF], x_lo_mm: float, x_hi_mm: float) -> tuple[ArrayF, ArrayF]:
     """(x_mm, measured depth µm) of the groove from the machine's final surface."""
     from firmware_sim.profilometer import Talysurf, measure_groove
 
@@ -127,7 +126,7 @@ def _pmac_k_n(rig: Rig) -> float:
                                     p.f("pmac.tilt_deg"))
 
 
-def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[Arr, Arr]]:
+def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[ArrayF, ArrayF]]:
     """Load of every bus per 10 ms window of virtual time, from the frames nodes really sent."""
     windows: dict[str, dict[int, float]] = defaultdict(lambda: defaultdict(float))
     for stats in run.stats.values():
@@ -136,7 +135,7 @@ def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[Arr, Arr]]:
             t = frame_time_s(int(dlc), fd=bool(fd), extended=bool(ext), brs=bool(fd) and spec.data_bitrate > 0,
                              bitrate=spec.bitrate, data_bitrate=spec.data_bitrate)
             windows[bus][int(win)] += count * t
-    out: dict[str, tuple[Arr, Arr]] = {}
+    out: dict[str, tuple[ArrayF, ArrayF]] = {}
     w_s = TRAFFIC_WINDOW_NS / 1e9
     for bus, wins in windows.items():
         idx = np.array(sorted(wins))
@@ -145,7 +144,7 @@ def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[Arr, Arr]]:
     return out
 
 
-def peak_to_mean(t_s: Arr, f: Arr, rpm: float, t_from: float, t_to: float) -> float:
+def peak_to_mean(t_s: ArrayF, f: ArrayF, rpm: float, t_from: float, t_to: float) -> float:
     """Mean over whole revolutions of the per-revolution peak over the mean force."""
     sel = (t_s >= t_from) & (t_s < t_to)
     t, x = t_s[sel], f[sel]
@@ -165,14 +164,14 @@ def peak_to_mean(t_s: Arr, f: Arr, rpm: float, t_from: float, t_to: float) -> fl
 END_MARGIN_MM = 0.2
 
 
-def core_mask(x_mm: Arr) -> npt.NDArray[np.bool_]:
+def core_mask(x_mm: ArrayF) -> npt.NDArray[np.bool_]:
     """Where the error metrics are taken: x more than :data:`END_MARGIN_MM` inside both ends
     (all of x for a groove shorter than twice the margin)."""
     core = (x_mm > x_mm[0] + END_MARGIN_MM) & (x_mm < x_mm[-1] - END_MARGIN_MM)
     return core if core.any() else np.ones(x_mm.shape, dtype=bool)
 
 
-def error_stats_um(x_mm: Arr, error_um: Arr) -> tuple[float, float]:
+def error_stats_um(x_mm: ArrayF, error_um: ArrayF) -> tuple[float, float]:
     """(max |e|, rms e) in µm over :func:`core_mask`: the summary's ``max_abs_error_um`` and
     ``rms_error_um``, and what the error plots' legends show."""
     err = error_um[core_mask(x_mm)]

@@ -70,5 +70,10 @@ def cmd_run(args: argparse.Namespace) -> int:
         return fail(str(exc))
     for w in caught:
         print(f"hilbridge: warning: {w.message}", file=sys.stderr)
+    errors = {n: k for n, k in result.summary.get("frame_errors", {}).items() if k}
+    if errors:
+        print(f"warning: {sum(errors.values())} received frames could not be used and were ignored "
+              f"({', '.join(f'{n} {k}' for n, k in errors.items())}): IDs not in the harness or data that does "
+              "not decode, from another sender on the bus; frame_errors in the summary", file=sys.stderr)
     print(json.dumps(result.summary, indent=2, default=float))
     return 0

@@ -37,18 +37,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, ClassVar
 
-import numpy as np
-import numpy.typing as npt
-
 from bridge.recording.reader import Recording
 from bridge.rig.config import Rig
 from bridge.rig.specs import RigSpec
 from bridge.runtime.results import RunOutput
-from firmware_sim.base import Params, ParamValue
+from firmware_sim.base import ArrayF, Params, ParamValue
 
-Arr = npt.NDArray[np.float64]
 #: Named columns of equal length: what ``compare`` overlays and a report directory keeps.
-Series = dict[str, Arr]
+Series = dict[str, ArrayF]
 Summary = dict[str, Any]
 
 

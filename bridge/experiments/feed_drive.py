@@ -38,7 +38,6 @@ from bridge.analysis.feed_drive import (
     oscillation_rms,
 )
 from bridge.experiments.contract import (
-    Arr,
     Experiment,
     Figure,
     Metric,
@@ -52,7 +51,7 @@ from bridge.experiments.contract import (
 from bridge.rig.config import Rig
 from bridge.rig.specs import FEED_DRIVE_RIG
 from bridge.runtime.results import Logs, RunOutput
-from firmware_sim.base import ParamError, Params, ParamValue
+from firmware_sim.base import ArrayF, ParamError, Params, ParamValue
 from firmware_sim.cascade import param_value, run_duration_s
 from firmware_sim.feed_drive import MAX_STATIC_TORQUE_NM, NOMINAL_TORQUE_NM
 from firmware_sim.trajectory import Phase
@@ -190,7 +189,7 @@ def plot_static_torque(path: Path, runs: Sequence[tuple[str, Series]], title: st
         plt.close(fig)
 
 
-def plot_velocity_steps(path: Path, runs: Sequence[tuple[str, Arr, Arr]], step_mm_per_min: float,
+def plot_velocity_steps(path: Path, runs: Sequence[tuple[str, ArrayF, ArrayF]], step_mm_per_min: float,
                         step_t_s: float) -> None:
     """Fig. 8: the velocity loops' step responses, (label, t s, slide velocity mm/min) per run:
     raw (thin) and without the encoder chatter above :data:`OSCILLATION_HIGHPASS_HZ` (thick)."""

@@ -15,7 +15,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import numpy.typing as npt
 
 from bridge.analysis.hashing import sha256_of_arrays
 from bridge.experiments.contract import (
@@ -31,7 +30,7 @@ from bridge.experiments.contract import (
 from bridge.rig.config import Rig, make_rig
 from bridge.rig.specs import LARGE_GROOVE_RIG
 from bridge.runtime.results import RunOutput
-from firmware_sim.base import ParamError, Params, ParamValue
+from firmware_sim.base import ArrayF, ParamError, Params, ParamValue
 from firmware_sim.large_groove import TOOLS, tool_stiffness_n_per_m
 from firmware_sim.large_groove_model import CrossSection, radius_error_um
 from firmware_sim.motion import (
@@ -40,8 +39,6 @@ from firmware_sim.motion import (
     LARGE_GROOVE_ROUGH_RADIUS_MM,
 )
 from firmware_sim.pmac import program_duration_s
-
-ArrayF = npt.NDArray[np.float64]
 
 DEFAULT_TOOL = "0.8mm"
 #: The load cell's charge-amplifier range for this rig: ±10 V = ±100 N (the 3.0 mm rough

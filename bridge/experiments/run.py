@@ -120,6 +120,8 @@ def run_experiment(
             summary = exp.summary_of(rig, out)
             summary["settings"] = record_of_settings
             summary["software"] = software()
+            # frames a node received but could not use: IDs not in the harness, data that does not decode
+            summary["frame_errors"] = {n: int(s.get("frame_errors", 0)) for n, s in out.stats.items()}
             if realtime:
                 summary["realtime"] = realtime_summary(out.stats)
             if recorder is not None:
