@@ -475,7 +475,7 @@ def run_bus_free(harness: Harness, devices: Sequence[Device], t_end_ns: int) -> 
             raise RuntimeError("run_bus_free: no device can advance (a wire without a producer among the devices?)")
 
 
-# -- summaries --------------------------------------------------------------------------------
+# -- parameters, harness and program of a rig ------------------------------------------------
 def param_value(params: Mapping[str, ParamValue], key: str) -> ParamValue:
     if key in params:
         return params[key]

@@ -8,10 +8,11 @@ import sys
 import warnings
 from pathlib import Path
 
-from bridge.cli.common import add_param_args, add_run_args, fail, prepare_config, realtime_options
+from bridge.cli.common import add_param_args, add_run_args, fail, realtime_options
 from bridge.experiments.registry import EXPERIMENTS, Compensation, Tuning
 from bridge.experiments.reports import ReportWarning
 from bridge.rig.config import parse_sets
+from bridge.rig.hardware import Hardware, load_hardware
 from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError
 
@@ -51,7 +52,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.hub:
             host, _, port = args.hub.rpartition(":")
             hub = (host or "127.0.0.1", int(port))
-        _, hardware = prepare_config(args.config)  # a [hardware] table is for real time
+        hardware = load_hardware(args.config) if args.config is not None else Hardware()  # for real time
         if hardware.devices and not args.realtime:
             return fail(f"{args.config} maps devices to interfaces ([hardware]): that needs --realtime")
         if args.realtime and Transport(args.transport) is Transport.VIRTUAL:
