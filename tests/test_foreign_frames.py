@@ -51,7 +51,7 @@ def _inject_when_running(port: int, done: threading.Event, errors: list[str]) ->
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     tmp = tmp_path_factory.mktemp("foreign")
     clean = run_experiment("linear-groove", compensation="deflection", transport=Transport.VIRTUAL,
-                           duration_s=DURATION_S, seed=SEED).summary
+                           duration_s=DURATION_S, seed=SEED, show_progress=False)
     hub = HubServer(host="127.0.0.1", port=0)
     port = hub.start()
     done, errors = threading.Event(), []
@@ -60,14 +60,14 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     path = tmp / "hub.mcap"
     try:
         dirty = run_experiment("linear-groove", compensation="deflection", transport=Transport.HUB,
-                               duration_s=DURATION_S, seed=SEED, record=path,
-                               hub_address=("127.0.0.1", port)).summary
+                               duration_s=DURATION_S, seed=SEED, record=path, hub_address=("127.0.0.1", port),
+                               show_progress=False)
     finally:
         done.set()
         injector.join(30)
         hub.stop()
     assert not errors, errors
-    return {"clean": clean, "dirty": dirty, "path": path}
+    return {"clean": clean.summary, "dirty": dirty.summary, "path": path}
 
 
 def test_the_summary_counts_what_each_node_could_not_use(runs: dict[str, Any]) -> None:

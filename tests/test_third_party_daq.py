@@ -89,6 +89,7 @@ def _check(rig: EmulatedRig, run: ExperimentRun, stats: dict) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_third_party_daq_on_the_rig_fixture(hilbridge_rig: RigFactory) -> None:
     rig = hilbridge_rig("linear-groove", device_under_test="daq", compensation="deflection", duration_s=1.0)
     assert set(rig.buses) == {"sensor", "control"}
@@ -97,6 +98,7 @@ def test_third_party_daq_on_the_rig_fixture(hilbridge_rig: RigFactory) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(hilbridge_rig: RigFactory) -> None:
     # python-can's stock slcan client reads its port one byte per call: about 400 64-byte FD
     # frames/s here, so the sensor wires run at 2.5 kHz (250 force frames/s) for this test
@@ -138,6 +140,7 @@ def daq_step(force: dict[str, float], daq_out: cantools.database.Message) -> can
 
 
 @pytest.mark.slow
+@pytest.mark.realtime
 def test_your_own_device_in_the_test_s_thread(hilbridge_rig: RigFactory) -> None:
     """The test of docs/testing-your-device.md, as it stands there (the device in this process:
     no recording, whose listener would share this process's CPU with it)."""

@@ -18,7 +18,8 @@ from firmware_sim.base import ParamError
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("node", help="run one device alone on a bus (its own process, or against real hardware)")
-    p.add_argument("device", help="node name: pmac, daq, machine (or feed_drive for the feed-drive rig)")
+    p.add_argument("device", help="node name: pmac, daq, machine (or feed_drive for the feed-drive rig); with "
+                                  "--realtime a comma list runs those devices co-located in this process")
     can.cli.add_bus_arguments(p)
     p.add_argument("--bus", action="append", default=[], metavar="NAME=CHANNEL",
                    help="put harness bus NAME on CHANNEL (default: all buses on --channel)")
@@ -43,7 +44,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_node(args: argparse.Namespace) -> int:
-    from bridge.rig.node_process import save_node_output
+    from bridge.rig.node_process import report_faults, save_node_output
     from bridge.runtime.node import NodeRuntime
     from bridge.transports.virtual import shutdown_all
 
@@ -66,8 +67,11 @@ def cmd_node(args: argparse.Namespace) -> int:
         rig = experiment_rig(args.experiment, config=config, values=values)
     except (ParamError, ValueError) as exc:
         return fail(str(exc))
-    if args.device not in rig.spec.devices:
-        return fail(f"no device {args.device!r} in this rig (devices: {', '.join(rig.spec.devices)})")
+    if "," in args.device and not args.realtime:
+        return fail(f"{args.device!r}: several devices in one process (co-located) run in real time: add --realtime")
+    for device in args.device.split(","):
+        if device not in rig.spec.devices:
+            return fail(f"no device {device!r} in this rig (devices: {', '.join(rig.spec.devices)})")
     if args.realtime:
         from bridge.rig.node_process import run_realtime_node
 
@@ -129,4 +133,4 @@ def cmd_node(args: argparse.Namespace) -> int:
         save_node_output(args.out, rt)
     print(f"{args.device}: done at t = {rt.t_done_ns / 1e9:.6f} s, {rt.frames_sent} frames sent, "
           f"{rt.frames_received} received", file=sys.stderr)
-    return 0
+    return report_faults(rt)

@@ -3,16 +3,24 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import warnings
 from pathlib import Path
 
-from bridge.cli.common import add_param_args, add_run_args, fail, realtime_options
+from bridge.cli.common import (
+    add_param_args,
+    add_run_args,
+    fail,
+    port_number,
+    prepare_config,
+    realtime_options,
+)
 from bridge.experiments.registry import EXPERIMENTS, Compensation, Tuning
 from bridge.experiments.reports import ReportWarning
+from bridge.recording.format import TIME_ORIGINS, RecordingError
+from bridge.recording.live import DEFAULT_PORT
 from bridge.rig.config import parse_sets
-from bridge.rig.hardware import Hardware, load_hardware
+from bridge.runtime.results import EXIT_FAULT, RunError, json_text
 from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError
 
@@ -35,10 +43,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--summary", type=Path, help="write the summary JSON here (before any report)")
     r.add_argument("--report", type=Path, metavar="DIR", help="write the figures and report.md here")
     r.add_argument("--record", type=Path, metavar="FILE.mcap", help="record every frame and signal to MCAP")
+    r.add_argument("--time-origin", choices=TIME_ORIGINS, default="wall",
+                   help="the recording's log times count from the wall clock at the start (wall, default: a viewer "
+                        "shows when the run happened) or from zero (log time = virtual time); messages keep the "
+                        "virtual time either way")
+    r.add_argument("--live", nargs="?", type=port_number, const=DEFAULT_PORT, default=None, metavar="PORT",
+                   help=f"serve the run to Foxglove as it goes (WebSocket on 127.0.0.1:PORT, default {DEFAULT_PORT}; "
+                        "0: any free port): the recording's topics and /plot/* (needs the live extra)")
     r.add_argument("--hub", metavar="HOST:PORT", help="use a running hub instead of starting one")
     r.add_argument("--quiet", action="store_true", help="no progress bar")
     add_run_args(r)
     r.set_defaults(func=cmd_run)
+
+
+def _say_live(url: str) -> None:
+    print(f"live view: {url} (Foxglove: Open connection, Foxglove WebSocket; layout docs/foxglove-layout.json)",
+          file=sys.stderr, flush=True)
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -52,7 +72,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         if args.hub:
             host, _, port = args.hub.rpartition(":")
             hub = (host or "127.0.0.1", int(port))
-        hardware = load_hardware(args.config) if args.config is not None else Hardware()  # for real time
+        _, hardware = prepare_config(args.config)  # a [hardware] table is for real time
+        realtime = realtime_options(args)  # refuses real-time options without --realtime
+        hardware = hardware.with_external(list(args.external))
         if hardware.devices and not args.realtime:
             return fail(f"{args.config} maps devices to interfaces ([hardware]): that needs --realtime")
         if args.realtime and Transport(args.transport) is Transport.VIRTUAL:
@@ -64,17 +86,27 @@ def cmd_run(args: argparse.Namespace) -> int:
                 args.experiment, compensation=args.compensation, tuning=args.tuning, tool=args.tool,
                 transport=Transport(args.transport), duration_s=args.duration, config=args.config,
                 settings=sets, seed=args.seed, report_dir=args.report, summary_path=args.summary, record=args.record,
-                hub_address=hub, show_progress=not args.quiet, realtime=realtime_options(args),
-                hardware=hardware if args.realtime else None,
+                hub_address=hub, show_progress=not args.quiet, realtime=realtime,
+                hardware=hardware if args.realtime else None, time_origin=args.time_origin,
+                live_port=args.live, on_live=_say_live,
             )
-    except (ParamError, ValueError) as exc:
+    except (ParamError, ValueError, RecordingError) as exc:
         return fail(str(exc))
+    except RunError as exc:
+        return fail(str(exc), code=1)
     for w in caught:
         print(f"hilbridge: warning: {w.message}", file=sys.stderr)
-    errors = {n: k for n, k in result.summary.get("frame_errors", {}).items() if k}
+    summary = result.summary
+    errors = {n: k for n, k in summary.get("frame_errors", {}).items() if k}
     if errors:
-        print(f"warning: {sum(errors.values())} received frames could not be used and were ignored "
+        print(f"hilbridge: warning: {sum(errors.values())} received frames could not be used and were ignored "
               f"({', '.join(f'{n} {k}' for n, k in errors.items())}): IDs not in the harness or data that does "
               "not decode, from another sender on the bus; frame_errors in the summary", file=sys.stderr)
-    print(json.dumps(result.summary, indent=2, default=float))
+    print(json_text(summary))
+    faults = summary.get("faults") or []
+    if faults:
+        print(f"hilbridge: the run ended in a fault ({len(faults)} report(s)); the summary is written:", file=sys.stderr)
+        for line in faults:
+            print(f"  {line}", file=sys.stderr)
+        return EXIT_FAULT
     return 0

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import contextlib
 import enum
-import json
 import sys
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,7 @@ from bridge.rig.config import Rig
 from bridge.rig.hardware import Hardware
 from bridge.rig.orchestrate import run_rig
 from bridge.runtime.realtime import RealtimeOptions, realtime_summary
-from bridge.runtime.results import Logs, RunOutput
+from bridge.runtime.results import Logs, RunOutput, json_text
 from bridge.transports.busmap import Transport
 from firmware_sim.base import ParamError, ParamValue
 from protocols.busload import check_harness
@@ -78,6 +77,9 @@ def run_experiment(
     show_progress: bool = False,
     realtime: bool | RealtimeOptions = False,
     hardware: Hardware | None = None,
+    time_origin: str = "wall",
+    live_port: int | None = None,
+    on_live: Callable[[str], None] | None = None,
 ) -> ExperimentRun:
     """Run experiment ``name`` end to end; return its summary and logs.
 
@@ -91,7 +93,10 @@ def run_experiment(
     report); ``record``: an MCAP recording of every frame, signal and log; ``realtime``: every
     node in its own process on the wall clock (True or a
     :class:`~bridge.runtime.realtime.RealtimeOptions`); ``hardware``: which devices run on which
-    interfaces or are external (real time only).
+    interfaces or are external (real time only). ``time_origin``: what the recording's log times
+    count from ("wall" or "zero", :class:`bridge.recording.recorder.RunRecorder`); ``live_port``:
+    serve the run to Foxglove on this port (0: any free one) as it goes, with or without
+    ``record``; ``on_live(url)`` is called once it serves, before the nodes start.
 
     Raises ParamError for bad settings (one line naming the setting) and RunError for a run
     that failed (naming the node and what it said).
@@ -105,10 +110,15 @@ def run_experiment(
     recorder = None
     stop_signals: contextlib.AbstractContextManager[None] = contextlib.nullcontext()
     record_path = Path(record) if record is not None else None
-    if record_path is not None:
-        record_path.parent.mkdir(parents=True, exist_ok=True)
-        recorder = RunRecorder(record_path, rig, experiment=exp.name)
+    if record_path is not None or live_port is not None:
+        if record_path is not None:
+            record_path.parent.mkdir(parents=True, exist_ok=True)
+        recorder = RunRecorder(record_path, rig, experiment=exp.name, time_origin=time_origin, live_port=live_port)
         stop_signals = terminate_as_interrupt()  # SIGTERM unwinds like Ctrl-C: the file gets closed
+        if recorder.live_url is not None and on_live is not None:
+            on_live(recorder.live_url)
+        if recorder.live_url is not None and on_live is not None:
+            on_live(recorder.live_url)
     with stop_signals:
         try:
             out = run_rig(rig, _transport(transport), progress=bar.update_to if bar else None,
@@ -122,10 +132,16 @@ def run_experiment(
             summary["software"] = software()
             # frames a node received but could not use: IDs not in the harness, data that does not decode
             summary["frame_errors"] = {n: int(s.get("frame_errors", 0)) for n, s in out.stats.items()}
+            summary["faults"] = out.faults()
             if realtime:
                 summary["realtime"] = realtime_summary(out.stats)
+                if "hub_os" in out.info:
+                    summary["realtime"]["hub"] = {"os": out.info["hub_os"]}
             if recorder is not None:
-                summary["recording"] = str(record_path)
+                if record_path is not None:
+                    summary["recording"] = str(record_path)
+                if recorder.live_url is not None:
+                    summary["live"] = recorder.live_url
                 recorder.finish(out, summary)
         except BaseException as exc:
             if recorder is not None:  # an interrupted or failed run: close the file validly
@@ -148,7 +164,7 @@ def run_experiment(
 def write_summary(path: Path, summary: Mapping[str, Any]) -> None:
     """The summary as JSON (what ``hilbridge run`` prints)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    path.write_text(json_text(summary) + "\n")  # NaN and inf as null: strict JSON
 
 
 class _RunProgress:

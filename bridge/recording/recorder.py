@@ -48,6 +48,7 @@ from __future__ import annotations
 
 import binascii
 import contextlib
+import heapq
 import io
 import json
 import os
@@ -65,7 +66,7 @@ import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import IO, TYPE_CHECKING, Any
 
 import can
 import numpy as np
@@ -84,8 +85,20 @@ from bridge.recording.format import (
     NOTE_TOPIC,
     RUN_FORMAT,
     SIGNAL_BLOCK_SCHEMA_PREFIX,
+    TIME_ORIGINS,
     RecordingError,
     note_level,
+)
+from bridge.recording.live import (
+    BUS_LOAD_WINDOW_NS,
+    DEFLECTION_WIRE,
+    FORCE_WIRE,
+    PLOT_BUS_LOAD,
+    PLOT_DEFLECTION,
+    PLOT_FORCE,
+    LiveError,
+    LiveServer,
+    plot_schemas,
 )
 from bridge.recording.mcap_io import (
     CAN_FRAME_SCHEMA,
@@ -94,16 +107,22 @@ from bridge.recording.mcap_io import (
     McapRecorder,
 )
 from bridge.rig.config import Rig
+from bridge.runtime.results import json_text
+from protocols.busload import frame_time_s
 from protocols.decode import FrameDecoder
 from protocols.errors import FrameError
 from protocols.frames import StreamCodec
-from protocols.wires import EventFrame, StreamWire
+from protocols.wires import EventFrame, Harness, StreamWire
 
 if TYPE_CHECKING:
     pass
 
 
 _B = {True: "true", False: "false"}
+#: Longest wall time a frame waits in RunRecorder before it goes to a live view's writer.
+LIVE_FLUSH_S = 0.1
+#: The live view's plot topic of each wire it plots.
+_PLOT_OF = {FORCE_WIRE: PLOT_FORCE, DEFLECTION_WIRE: PLOT_DEFLECTION}
 
 
 # --- writing --------------------------------------------------------------------------------
@@ -147,14 +166,105 @@ def _use_fast_chunks(writer: Any) -> bool:
 
 
 class _RunMcap(McapRecorder):
-    """McapRecorder plus writing pre-encoded JSON payloads (the raw-frame hot path)."""
+    """McapRecorder plus pre-encoded JSON payloads (the raw-frame hot path), in log-time order.
 
-    def __init__(self, *args: Any, **kwargs: Any) -> None:
+    Messages come as frames arrive, stamped in virtual time, which is not log-time order: wires
+    of different rates interleave (a 10-sample force frame is stamped with its last sample), and
+    a signal block is written when its ``block_s`` is complete, stamped with its first sample.
+    So every message is held in a heap and written once ``horizon_ns`` of newer virtual time
+    has arrived: each channel and the whole file then go forward in log time, which streaming
+    readers (``mcap cat``, ``can.LogReader``, Foxglove over a stream) need. A message older than
+    the last one written (it came later than the horizon allows) is written at that last time
+    and counted in :attr:`late`; its payload keeps its own time. Memory: the messages of one
+    horizon. ``log_time`` = ``origin_ns`` + virtual time (0: the epoch; the wall clock at the
+    start: a viewer shows the run when it happened).
+    """
+
+    def __init__(self, *args: Any, origin_ns: int, horizon_ns: int, live: LiveServer | None = None,
+                 **kwargs: Any) -> None:
+        self.live = live  # every message written goes to its clients too (before super(): add_channel)
+        self._topic_of: dict[int, str] = {}
         super().__init__(*args, **kwargs)
         self.fast_chunks = _use_fast_chunks(self._writer)
+        self.origin_ns = origin_ns
+        self.horizon_ns = horizon_ns
+        self.late = 0  # messages written at a later time than their own (see the class doc)
+        self.max_lateness_ns = 0  # the most a message arrived behind the newest one
+        # heap of (virtual ns, arrival, MCAP channel id or a live-only topic, payload)
+        self._held: list[tuple[int, int, int | str, bytes]] = []
+        self._arrivals = 0
+        self._newest_ns = 0
+        self._written_ns = 0
 
     def write_payload(self, cid: int, payload: bytes, log_time_ns: int) -> None:
         self._add(cid, payload, log_time_ns, log_time_ns)
+
+    def add_channel(self, topic: str, schema_name: str, json_schema: Mapping[str, Any], *,
+                    metadata: Mapping[str, str] | None = None) -> int:
+        cid = super().add_channel(topic, schema_name, json_schema, metadata=metadata)
+        self._topic_of[cid] = topic
+        if self.live is not None:
+            self.live.add_channel(topic, schema_name, json_schema, metadata)
+        return cid
+
+    def publish_live(self, topic: str, payload: bytes, t_ns: int) -> None:
+        """A live-only message (a plot topic), in log-time order with the others."""
+        self._hold(t_ns, topic, payload)
+
+    def _add(self, cid: int, payload: bytes, log_time_ns: int, publish_time_ns: int) -> None:
+        """Hold a message stamped ``log_time_ns`` (virtual); write what is now ``horizon_ns`` old."""
+        self._hold(log_time_ns, cid, payload)
+
+    def _hold(self, log_time_ns: int, key: int | str, payload: bytes) -> None:
+        if log_time_ns > self._newest_ns:
+            self._newest_ns = log_time_ns
+        elif self._newest_ns - log_time_ns > self.max_lateness_ns:
+            self.max_lateness_ns = self._newest_ns - log_time_ns
+        heapq.heappush(self._held, (log_time_ns, self._arrivals, key, payload))
+        self._arrivals += 1
+        due = self._newest_ns - self.horizon_ns
+        held = self._held
+        while held and held[0][0] <= due:
+            self._write_held(*heapq.heappop(held))
+
+    def _write_held(self, t_ns: int, _arrival: int, key: int | str, payload: bytes) -> None:
+        if t_ns < self._written_ns:
+            self.late += 1
+            t_ns = self._written_ns
+        self._written_ns = t_ns
+        t = self.origin_ns + t_ns
+        if isinstance(key, str):  # live only
+            assert self.live is not None  # internal: publish_live is called only with a live view
+            self.live.publish(key, payload, t)
+            return
+        super()._add(key, payload, t, t)
+        if self.live is not None:
+            self.live.publish(self._topic_of[key], payload, t)
+
+    def drain(self) -> None:
+        """Write every message still held, in order (at the end of the run)."""
+        while self._held:
+            self._write_held(*heapq.heappop(self._held))
+
+    def write_known_at_end(self, topic: str, payload: Mapping[str, Any], t_ns: int) -> None:
+        """A message only known when the run has ended (the nodes' notes), at its own virtual time:
+        its channel stays in order, but it lies before the file's last messages."""
+        cid = self.channel_id(topic)
+        assert cid is not None  # internal: registered by the caller
+        t = self.origin_ns + t_ns
+        data = orjson.dumps(payload)
+        super()._add(cid, data, t, t)
+        if self.live is not None:
+            self.live.publish(topic, data, t)
+
+    def stop(self) -> None:
+        if not self._stopped:
+            self.drain()
+        try:
+            super().stop()
+        finally:
+            if self.live is not None:
+                self.live.stop()
 
     def channel_id(self, topic: str) -> int | None:
         return self._channels.get(topic)
@@ -204,13 +314,22 @@ class RunRecorder:
 
     Parameters
     ----------
-    path : output file (``.mcap``)
-    rig : the run's rig (parameters, harness)
+    path : output file (``.mcap``), or None for a live view alone (``live_port``)
+    rig : the run's rig (parameters, harness); or give ``harness`` alone (``hilbridge monitor``:
+        no rig metadata, no rig.toml)
     experiment : experiment name (``hilbridge run`` argument)
     block_s : decoded-signal block length in s of sample time (one message per wire per block)
     batch_frames : frames sent to the writer process at a time
     chunk_bytes, chunk_span_s, compression : passed to :class:`McapRecorder`
     timeout_s : longest wait for the writer to finish the file
+    time_origin : what ``log_time`` counts from: "wall" (default: the wall clock when the
+        recording starts, so a viewer shows the run when it happened) or "zero" (virtual time
+        itself: the epoch, 1970-01-01). Either way every payload keeps the virtual time and
+        metadata ``run`` has ``time_origin`` and ``time_origin_ns``.
+    reorder_s : virtual time a message is held so the file goes forward in log time
+        (:class:`_RunMcap`); more than the most any message arrives behind a newer one
+    live_port, live_host : also serve every message to Foxglove over its WebSocket protocol
+        (:mod:`bridge.recording.live`; port 0: any free one, :attr:`live_url` says which)
 
     Use: :meth:`on_frame` for every frame (one caller at a time), then :meth:`finish`
     with the run's output, or :meth:`abort` if the run failed.
@@ -232,10 +351,11 @@ class RunRecorder:
 
     def __init__(
         self,
-        path: str | os.PathLike[str],
-        rig: Rig,
+        path: str | os.PathLike[str] | None,
+        rig: Rig | None = None,
         *,
         experiment: str,
+        harness: Harness | None = None,
         block_s: float = 0.01,
         batch_frames: int = 2048,
         chunk_bytes: int = 256 * 1024,
@@ -243,7 +363,19 @@ class RunRecorder:
         compression: str = "zstd",
         timeout_s: float = 600.0,
         writer: str = "auto",
+        time_origin: str = "wall",
+        reorder_s: float = 0.2,
+        live_port: int | None = None,
+        live_host: str = "127.0.0.1",
     ) -> None:
+        if rig is None and harness is None:
+            raise ValueError("RunRecorder needs the rig (or, for a live view of a bus, its harness)")
+        if path is None and live_port is None:
+            raise ValueError("RunRecorder needs a path, a live_port, or both")
+        if time_origin not in TIME_ORIGINS:
+            raise ValueError(f"time_origin must be one of {', '.join(TIME_ORIGINS)}, got {time_origin!r}")
+        if not reorder_s >= 0:
+            raise ValueError(f"reorder_s must be >= 0 s, got {reorder_s}")
         if not block_s > 0:
             raise ValueError(f"block_s must be > 0 s, got {block_s}")
         if batch_frames < 1:
@@ -253,24 +385,39 @@ class RunRecorder:
         if writer == "auto":  # use another core when there is one
             writer = "process" if (os.cpu_count() or 1) > 1 else "thread"
         self.writer = writer
-        self.path = Path(path).resolve()
+        self.path = Path(path).resolve() if path is not None else None
         self.rig = rig
+        self.live_url: str | None = None  # ws://host:port once the live view serves
         self.experiment = experiment
         self.timeout_s = timeout_s
         self.frames = 0  # frames handed to on_frame
         self.result: dict[str, Any] = {}  # the writer's counts, after finish()/abort()
-        self._batch_frames = batch_frames
+        # A live view gets frames within LIVE_FLUSH_S of wall time (and batches of at most 64),
+        # a file alone in big batches (cheaper per frame).
+        self._batch_frames = min(batch_frames, 64) if live_port is not None else batch_frames
+        self._flush_at: float | None = time.monotonic() + LIVE_FLUSH_S if live_port is not None else None
         self._buf: list[tuple[Any, ...]] = []  # (bus, id, flags…, dlc, is_rx, data) of each frame
         self._seq = 0  # number of the batch being filled
         self._closed = False
         try:
-            self.path.open("wb").close()  # fail here, clearly, if the file cannot be made
+            if self.path is not None:
+                self.path.open("wb").close()  # fail here, clearly, if the file cannot be made
         except OSError as exc:
             raise RecordingError(f"{path}: cannot create the recording: {exc.strerror or exc}") from exc
         self._link: _ProcessLink | _ThreadLink = _ProcessLink() if writer == "process" else _ThreadLink()
+        origin_ns = time.time_ns() if time_origin == "wall" else 0
         opts = {"block_s": block_s, "chunk_bytes": chunk_bytes, "chunk_span_s": chunk_span_s,
-                "compression": compression}
-        self._send(("open", str(self.path), rig, experiment, opts))
+                "compression": compression, "time_origin": time_origin, "origin_ns": origin_ns,
+                "reorder_ns": round(reorder_s * 1e9), "live_port": live_port, "live_host": live_host}
+        where = None if self.path is None else str(self.path)
+        self._send(("open", where, rig, rig.harness if rig is not None else harness, experiment, opts))
+        if live_port is not None:  # the writer answers with the port it serves on, or an error
+            reply, _ = self._link.reply(self.timeout_s)
+            if reply is None or reply[0] != "live":
+                self._link.close(5.0)
+                self._closed = True
+                raise RecordingError(f"live view: {reply[1] if reply else 'the recording writer did not start'}")
+            self.live_url = str(reply[1])
 
     @property
     def wait_s(self) -> float:
@@ -285,7 +432,9 @@ class RunRecorder:
                           msg.is_fd, msg.bitrate_switch, msg.error_state_indicator, msg.dlc, msg.is_rx,
                           bytes(msg.data)))
         self.frames += 1
-        if len(self._buf) >= self._batch_frames:
+        if len(self._buf) >= self._batch_frames or (self._flush_at is not None and time.monotonic() >= self._flush_at):
+            if self._flush_at is not None:
+                self._flush_at = time.monotonic() + LIVE_FLUSH_S
             # Batches carry a number: if Ctrl-C lands after the send and before the reset
             # below, abort() sends the same batch again and the writer skips it.
             self._send(("frames", self._seq, self._buf))
@@ -441,10 +590,10 @@ class _ThreadLink:
         try:
             opening = self._in.get()
             assert opening is not None and opening[0] == "open"  # internal: RunRecorder sends it first
-            _, path, rig, experiment, opts = opening
-            _Writer(path, rig, experiment, **opts).serve(self._in.get, self._out.put)
+            _, path, rig, harness, experiment, opts = opening
+            _Writer(path, rig, harness, experiment, **opts).serve(self._in.get, self._out.put)
         except BaseException as exc:  # reported to RunRecorder through the reply queue
-            self._out.put(("error", f"{type(exc).__name__}: {exc}"))
+            self._out.put(("error", _error_text(exc)))
 
     def send(self, message: tuple[Any, ...]) -> str | None:
         if not self._thread.is_alive():
@@ -481,6 +630,12 @@ class _ThreadLink:
         return "thread alive" if self._thread.is_alive() else "thread ended"
 
 
+def _error_text(exc: BaseException) -> str:
+    """What the writer reports of its error: the message alone for the ones a user can act on
+    (the live view's port, say), with the type for the unexpected."""
+    return str(exc) if isinstance(exc, LiveError) else f"{type(exc).__name__}: {exc}"
+
+
 @contextlib.contextmanager
 def _signals_held() -> Iterator[None]:
     """Hold SIGINT/SIGTERM (delivered when the block ends) so a pipe message is written whole."""
@@ -498,26 +653,43 @@ def _signals_held() -> Iterator[None]:
 class _Writer:
     """The recording process: decodes the frames it is sent and writes the MCAP file."""
 
-    def __init__(self, path: str, rig: Rig, experiment: str, *, block_s: float, chunk_bytes: int,
-                 chunk_span_s: float, compression: str) -> None:
-        self.path = path
-        self.harness = rig.harness
+    def __init__(self, path: str | None, rig: Rig | None, harness: Harness, experiment: str, *, block_s: float,
+                 chunk_bytes: int, chunk_span_s: float, compression: str, time_origin: str, origin_ns: int,
+                 reorder_ns: int, live_port: int | None, live_host: str) -> None:
+        self.path = path if path is not None else "the live view"
+        self.harness = harness
         self.frames = 0
         self.frames_by_bus: dict[str, int] = {}
         self.unknown_frames = 0  # IDs the harness does not have
         self.bad_frames = 0  # harness IDs whose data does not decode (wrong length, …)
         self.decode_errors: list[str] = []  # the first 1000 of those, named
         self._written_seq = -1  # last batch written
-        p = rig.params
-        meta = {
-            "run": {"format": RUN_FORMAT, "experiment": experiment, "seed": str(p["run.seed"]),
-                    "software": f"hilbridge {__version__}", "rig": rig.spec.name,
-                    "compensation": str(p.get("pmac.compensation", "")), "block_s": repr(block_s)},
-            "rig": {k: repr(v) if isinstance(v, float) else str(v) for k, v in sorted(p.as_dict().items())},
-        }
-        self._mcap = _RunMcap(path, metadata=meta, harness=self.harness, chunk_bytes=chunk_bytes,
-                              chunk_span_s=chunk_span_s, compression=compression)
-        self._mcap.add_attachment("rig.toml", rig.to_toml().encode(), "application/toml")
+        run_meta = {"format": RUN_FORMAT, "experiment": experiment, "software": f"hilbridge {__version__}",
+                    "block_s": repr(block_s), "time_origin": time_origin, "time_origin_ns": str(origin_ns)}
+        meta: dict[str, dict[str, str]] = {"run": run_meta}
+        if rig is not None:
+            p = rig.params
+            run_meta.update({"seed": str(p["run.seed"]), "rig": rig.spec.name,
+                             "compensation": str(p.get("pmac.compensation", ""))})
+            meta["rig"] = {k: repr(v) if isinstance(v, float) else str(v) for k, v in sorted(p.as_dict().items())}
+        # a live view alone: the same writer, its MCAP records go nowhere (uncompressed, to save the work)
+        target: str | IO[bytes] = path if path is not None else open(os.devnull, "wb")  # noqa: SIM115
+        live = LiveServer(live_port, live_host) if live_port is not None else None
+        self.live = live
+        self._mcap = _RunMcap(target, metadata=meta, harness=self.harness, chunk_bytes=chunk_bytes,
+                              chunk_span_s=chunk_span_s, compression=compression if path is not None else "none",
+                              origin_ns=origin_ns, horizon_ns=reorder_ns, live=live)
+        if rig is not None:
+            self._mcap.add_attachment("rig.toml", rig.to_toml().encode(), "application/toml")
+        self._plots = plot_schemas(self.harness) if live is not None else {}
+        for topic, schema in self._plots.items():
+            assert live is not None  # internal: plots only with a live view
+            live.add_channel(topic, schema["title"], schema)
+        # /plot/bus_load: seconds of bus time of the frames of each window, per window and bus
+        self._load: dict[int, dict[str, float]] = {}
+        self._frame_s: dict[tuple[Any, ...], float] = {}  # bus time of a frame, by its fields
+        self._load_window_ns = BUS_LOAD_WINDOW_NS
+        self._bus_specs = {b.name: b for b in self.harness.buses}
         self._decoder = FrameDecoder(self.harness)
         block_ns = round(block_s * 1e9)
         self._streams: dict[tuple[str, int], _Stream] = {}
@@ -541,6 +713,7 @@ class _Writer:
 
     def counts(self) -> dict[str, Any]:
         return {"frames_recorded": self.frames, "run_frames": self.run_frames, "unknown_frames": self.unknown_frames,
+                "late_messages": self._mcap.late,
                 "bad_frames": self.bad_frames, "decode_errors": list(self.decode_errors[:20]),
                 "frames_by_bus": dict(self.frames_by_bus)}
 
@@ -593,6 +766,8 @@ class _Writer:
             else:
                 self.unknown_frames += 1
             last[bus] = t_ns
+            if self.live is not None:
+                self._count_load(bus, fr, t_ns)
             rk = fr[:10]
             raw = raw_keys.get(rk)
             if raw is None:
@@ -666,24 +841,62 @@ class _Writer:
             msg[key] = values[j]
         # orjson: the shortest round-trip repr of every float (as json/repr), ~50x faster on arrays
         self._mcap.write_payload(st.cid, orjson.dumps(msg, option=orjson.OPT_SERIALIZE_NUMPY), first * st.period_ns)
+        topic = _PLOT_OF.get(st.wire.name)
+        if topic in self._plots:  # the last sample of each frame, one message each
+            last = slice(st.spf - 1, None, st.spf)
+            for j, i in enumerate(index[last].tolist()):
+                t_ns = i * st.period_ns
+                point = {"t_s": t_ns / 1e9, **{key: float(values[c][last][j]) for c, key in enumerate(st.keys)}}
+                self._mcap.publish_live(topic, orjson.dumps(point), t_ns)
         st.firsts = []
         st.datas = []
+
+    def _count_load(self, bus: str, fr: tuple[Any, ...], t_ns: int) -> None:
+        """Add a frame's time on its bus to its window of /plot/bus_load; publish the windows that
+        no frame can reach any more (half a reorder horizon behind)."""
+        spec = self._bus_specs.get(bus)
+        if spec is None:  # a frame of a channel the harness does not name
+            return
+        key = (bus, fr[2], fr[5], fr[6], len(fr[10]))  # bus, extended, FD, BRS, bytes
+        seconds = self._frame_s.get(key)
+        if seconds is None:
+            seconds = self._frame_s[key] = frame_time_s(len(fr[10]), fd=fr[5], extended=fr[2], brs=fr[6],
+                                                        bitrate=spec.bitrate, data_bitrate=spec.data_bitrate)
+        w = t_ns // self._load_window_ns
+        window = self._load.setdefault(w, dict.fromkeys(self._bus_specs, 0.0))
+        window[bus] += seconds
+        done = (t_ns - self._mcap.horizon_ns // 2) // self._load_window_ns
+        for old in [k for k in self._load if k < done]:
+            self._publish_load(old)
+
+    def _publish_load(self, w: int) -> None:
+        window_s = self._load_window_ns / 1e9
+        t_ns = w * self._load_window_ns
+        point = {"t_s": t_ns / 1e9, **{b: s / window_s for b, s in self._load.pop(w).items()}}
+        self._mcap.publish_live(PLOT_BUS_LOAD, orjson.dumps(point), t_ns)
+
+    def _flush_live(self) -> None:
+        for w in sorted(self._load):
+            self._publish_load(w)
 
     def _flush_blocks(self) -> None:
         for st in self._streams.values():
             if st.firsts:
                 self._emit_block(st)
+        self._flush_live()
 
     def _write_end(self, run: Mapping[str, Any], summary: Mapping[str, Any] | None) -> None:
         """Notes, logs, statistics, summary, result; ``run`` as RunRecorder.finish sends it."""
         mcap = self._mcap
+        mcap.drain()
         mcap.add_channel(NOTE_TOPIC, NOTE_SCHEMA_NAME, NOTE_SCHEMA)
         notes = [(max(0, round(float(t_s) * 1e9)), node, str(text))
                  for node, stats in run["stats"].items() for t_s, text in stats.get("notes", [])]
         for t_ns, node, text in sorted(notes, key=lambda n: n[0]):
-            mcap.write(NOTE_TOPIC, {"timestamp": {"sec": t_ns // 10**9, "nsec": t_ns % 10**9},
-                                    "level": note_level(text), "message": text, "name": node, "file": "", "line": 0,
-                                    "t_s": t_ns / 1e9}, t_ns)
+            stamp = mcap.origin_ns + t_ns  # foxglove.Log's own time: the log time
+            mcap.write_known_at_end(NOTE_TOPIC, {"timestamp": {"sec": stamp // 10**9, "nsec": stamp % 10**9},
+                                                 "level": note_level(text), "message": text, "name": node,
+                                                 "file": "", "line": 0, "t_s": t_ns / 1e9}, t_ns)
         mcap.flush()
         cctx = zstandard.ZstdCompressor(level=3)
         for node, logs in run["logs"].items():
@@ -692,13 +905,16 @@ class _Writer:
         info = {k: run[k] for k in ("transport", "wall_time_s", "sim_time_s", "frames", "stats")}
         mcap.add_attachment("run.json", json.dumps(info, default=str).encode(), "application/json")
         if summary is not None:
-            mcap.add_attachment("summary.json", json.dumps(summary, indent=2, default=float).encode(),
+            mcap.add_attachment("summary.json", json_text(summary).encode(),
                                 "application/json")
         self._write_result("complete", "", run, summary)
 
     def _write_result(self, status: str, reason: str, run: Mapping[str, Any] | None,
                       summary: Mapping[str, Any] | None = None) -> None:
+        self._mcap.drain()
         result = {"status": status, "frames_recorded": str(self.frames),
+                  "late_messages": str(self._mcap.late),
+                  "max_lateness_s": repr(self._mcap.max_lateness_ns / 1e9),
                   "unknown_frames": str(self.unknown_frames), "decode_errors": str(self.bad_frames),
                   "frames_by_bus": json.dumps(self.frames_by_bus, sort_keys=True)}
         if reason:
@@ -715,6 +931,8 @@ class _Writer:
 
     def serve(self, read: Callable[[], tuple[Any, ...] | None], reply: Callable[[tuple[Any, ...]], None]) -> None:
         """Write what ``read()`` yields until finish/abort, or until the pipe closes (then: interrupted)."""
+        if self.live is not None:  # RunRecorder waits for this before the run starts
+            reply(("live", self.live.url))
         try:
             while True:
                 message = read()
@@ -778,12 +996,12 @@ def _writer_main() -> int:
         opening = read()
         if opening is None or opening[0] != "open":
             return 2
-        _, path, rig, experiment, opts = opening
-        writer = _Writer(path, rig, experiment, **opts)
+        _, path, rig, harness, experiment, opts = opening
+        writer = _Writer(path, rig, harness, experiment, **opts)
         writer.serve(read, reply)
     except BaseException as exc:
         with contextlib.suppress(OSError):
-            reply(("error", f"{type(exc).__name__}: {exc}"))
+            reply(("error", _error_text(exc)))
         return 1
     return 0
 

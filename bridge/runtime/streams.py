@@ -1,111 +1,120 @@
-"""A node's input and output streams: samples stored at their instants, frames packed behind a sample index."""
+"""A node's input and output streams: samples stored at their instants, frames packed behind a sample index.
+
+Input stores
+------------
+Every input wire of a node has one *input store*: it files the wire's stream frames as they
+arrive and answers the device's reads. The node runtime (:class:`bridge.runtime.node.NodeRuntime`)
+talks to a store only through the :class:`InputStore` protocol and takes the store class as a
+parameter, so a runtime with other input semantics is a different store, not a subclass that
+reaches into the runtime. Two stores exist:
+
+* :class:`InStream` (virtual time): samples are held exactly, contiguous from index 0; a
+  device reads sample ``floor((t − latency)/T)`` and never past what is held (the runtime
+  only advances it that far), out-of-order frames wait in ``future`` until the gap fills.
+* :class:`LatestValueStore` (real time): the same index rule, but a sample not yet received
+  reads as the latest one that was (a real D/A-to-A/D wire), gaps are held over with the
+  last value, late frames are dropped, and each frame's link latency is measured.
+
+Both keep ``data[0]`` as the value before the first sample (zero) and sample k at ``data[k + 1]``.
+"""
 
 from __future__ import annotations
 
+import struct
+from array import array
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Protocol
 
 import can
 import numpy as np
 import numpy.typing as npt
 
-from protocols.frames import (
-    StreamCodec,
-)
+from firmware_sim.base import ArrayF
+from protocols.counters import SampleCounter
+from protocols.errors import HilbridgeError
+from protocols.frames import StreamCodec
 from protocols.wires import INDEX_HEADER_BYTES, StreamWire
 
 INF = 1 << 62
+#: Reads of up to this many instants compute their rows in plain Python: one servo period's
+#: reads are a few instants, where each numpy call costs more than the arithmetic.
+SMALL_READ = 16
 
 
-class WireMessage(can.Message):
-    """A :class:`can.Message` that is cheap to build and to copy.
+class StreamReadError(HilbridgeError, RuntimeError):
+    """A device read an input past what the virtual-time store holds (a device bug)."""
 
-    Buses that copy every frame they deliver (python-can's ``virtual`` does a ``deepcopy``
-    per receiver) spend most of a frame's cost in the generic copy; this one copies its
-    slots directly. It is a plain ``can.Message`` to every bus and reader.
+
+class LostSamples(HilbridgeError, RuntimeError):
+    """A producer ended while samples of its wire were missing (frames after them arrived)."""
+
+    def __init__(self, wire: str, first: int, last: int) -> None:
+        super().__init__(f"wire {wire!r} lost samples {first} to {last} on the link")
+        self.wire, self.first, self.last = wire, first, last
+
+
+class InputStore(Protocol):
+    """What the node runtime needs of one input wire's store.
+
+    ``wire`` is the wire, ``n`` the number of samples held (0..n−1), ``frames`` the frames
+    filed, ``end_ns`` the producer's end (None while it runs).
     """
-
-    __slots__ = ()
-
-    @classmethod
-    def frame(cls, can_id: int, extended: bool, data: bytes | bytearray, fd: bool) -> WireMessage:
-        m = cls.__new__(cls)
-        m.timestamp = 0.0
-        m.arbitration_id = can_id
-        m.is_extended_id = extended
-        m.is_remote_frame = False
-        m.is_error_frame = False
-        m.channel = None
-        m.data = bytearray(data)
-        m.dlc = len(data)
-        m.is_fd = fd
-        m.is_rx = True  # python-can's default for a new message
-        m.bitrate_switch = fd
-        m.error_state_indicator = False
-        return m
-
-    def __deepcopy__(self, memo: dict[int, Any] | None) -> WireMessage:
-        m = WireMessage.__new__(WireMessage)
-        m.timestamp = self.timestamp
-        m.arbitration_id = self.arbitration_id
-        m.is_extended_id = self.is_extended_id
-        m.is_remote_frame = self.is_remote_frame
-        m.is_error_frame = self.is_error_frame
-        m.channel = self.channel
-        m.data = bytearray(self.data)
-        m.dlc = self.dlc
-        m.is_fd = self.is_fd
-        m.is_rx = self.is_rx
-        m.bitrate_switch = self.bitrate_switch
-        m.error_state_indicator = self.error_state_indicator
-        return m
-
-
-def append_samples(store: Any, values: npt.NDArray[np.float64]) -> None:
-    """Append samples to a stream store (``data``, ``n``), growing it geometrically.
-
-    ``data[0]`` is the value before the first sample (zero); sample k lives at ``data[k + 1]``.
-    Shared by the virtual-time and the real-time input stores.
-    """
-    k = len(values)
-    n = store.n
-    if n + k + 1 > len(store.data):
-        grown = np.zeros((max(2 * len(store.data), n + k + 1), store.data.shape[1]))
-        grown[: n + 1] = store.data[: n + 1]
-        store.data = grown
-    store.data[n + 1 : n + k + 1] = values
-    store.n = n + k
-
-
-@dataclass
-class InStream:
-    """Received samples of one input wire, contiguous from index 0."""
 
     wire: StreamWire
-    codec: StreamCodec
-    data: npt.NDArray[np.float64]
-    n: int = 0  # samples 0..n-1 are held
-    future: dict[int, npt.NDArray[np.float64]] = field(default_factory=dict)
-    duplicates: int = 0
-    reordered: int = 0
-    frames: int = 0
-    end_ns: int | None = None  # producer finished: hold the last value until end_ns + latency
+    n: int
+    frames: int
+    end_ns: int | None
 
-    def __post_init__(self) -> None:
-        w = self.wire
-        self.need = w.payload_bytes
-        self.dtype = np.dtype(w.dtype)
-        self.count = w.samples_per_frame * len(w.channels)
-        self.shape = (w.samples_per_frame, len(w.channels))
+    def receive(self, data: bytes | bytearray) -> None:
+        """File one stream frame (index header + payload); raise ``FrameError`` if malformed."""
+
+    def horizon_ns(self) -> int:
+        """Device ticks with t < horizon can be computed from what is held (INF: never wait)."""
+
+    def sample(self, t_ns: npt.ArrayLike) -> ArrayF:
+        """Values at the instants ``t_ns`` (int ns), shape (len(t_ns), channels)."""
+
+    def at(self, t_ns: int) -> ArrayF:
+        """Values at one instant, shape (channels,) (a copy)."""
+
+    def end(self, t_ns: int) -> None:
+        """The producer ended at ``t_ns``: hold the last value from then on.
+
+        Raises :class:`LostSamples` if samples that can never arrive now are missing.
+        """
+
+    def counts(self) -> dict[str, int]:
+        """Samples, frames, duplicates, reordered and gaps_open, for the node's statistics."""
+
+
+class SampleBuffer:
+    """Samples of one wire by index: ``data[0]`` is the value before sample 0, sample k is ``data[k + 1]``.
+
+    Grows geometrically; ``n`` samples are held. Frames that arrive in order are kept as bytes
+    (:meth:`_push_raw`) and decoded together when a device reads (:meth:`materialize`): one
+    numpy decode per read instead of one per frame; ``n`` counts them already.
+    """
+
+    def __init__(self, wire: StreamWire) -> None:
+        self.wire = wire
+        self.codec = StreamCodec(wire)
+        self.data: ArrayF = np.zeros((4096, len(wire.channels)))
+        self.n = 0
+        self.frames = 0
+        self.end_ns: int | None = None
+        self.need = wire.payload_bytes
+        self.dtype = np.dtype(wire.dtype)
+        self.count = wire.samples_per_frame * len(wire.channels)
+        self.shape = (wire.samples_per_frame, len(wire.channels))
+        self.period_ns = wire.period_ns
+        self.latency_ns = wire.latency_ns
+        self._row_shift = wire.period_ns - wire.latency_ns
         # counts -> what is on the wire: volts for analog, counts otherwise
         self.scale = float(self.codec.to_wire_values(np.ones(1))[0])
-        # Frames that arrived in order are kept as bytes and decoded together when a device
-        # reads (one numpy decode per read instead of one per frame); n counts them already.
         self.raw: list[bytes | bytearray] = []
 
-    def push_raw(self, data: bytes | bytearray) -> None:
+    def _push_raw(self, data: bytes | bytearray) -> None:
         """The next frame, in order: hold its payload undecoded."""
-        self.frames += 1
         self.raw.append(data[INDEX_HEADER_BYTES:self.need])
         self.n += self.shape[0]
 
@@ -124,13 +133,49 @@ class InStream:
         np.multiply(np.frombuffer(body, self.dtype).reshape(k, self.shape[1]), self.scale,
                     out=self.data[n0 + 1 : self.n + 1])
 
-    def horizon_ns(self) -> int:
-        """Device ticks with t < horizon can be computed from what is held."""
-        if self.end_ns is not None:
-            return max(self.n * self.wire.period_ns, self.end_ns) + self.wire.latency_ns
-        return self.n * self.wire.period_ns + self.wire.latency_ns
+    def _reserve(self, n_total: int) -> None:
+        """Room for samples 0..n_total−1 (keeps the held ones)."""
+        if n_total + 1 > len(self.data):
+            grown = np.zeros((max(2 * len(self.data), n_total + 1), self.data.shape[1]))
+            grown[: self.n + 1] = self.data[: self.n + 1]
+            self.data = grown
 
-    def store(self, index: int, values: npt.NDArray[np.float64]) -> None:
+    def _append(self, values: ArrayF) -> None:
+        k = len(values)
+        self._reserve(self.n + k)
+        self.data[self.n + 1 : self.n + k + 1] = values
+        self.n += k
+
+    def _values(self, data: bytes | bytearray) -> ArrayF:
+        """One frame's samples in wire units (volts or counts)."""
+        return np.frombuffer(data, self.dtype, self.count, INDEX_HEADER_BYTES).reshape(self.shape) * self.scale
+
+
+class InStream(SampleBuffer):
+    """Virtual time: received samples of one input wire, contiguous from index 0."""
+
+    def __init__(self, wire: StreamWire) -> None:
+        super().__init__(wire)
+        self.future: dict[int, ArrayF] = {}
+        self.duplicates = 0
+        self.reordered = 0
+
+    # -- filing ------------------------------------------------------------------------------
+    def receive(self, data: bytes | bytearray) -> None:
+        if len(data) < self.need:
+            self.codec.decode(data)  # raises FrameError naming the wire and the lengths
+        # unwrap(low, n) inlined: this runs for every frame
+        n = self.n
+        delta = ((data[0] | (data[1] << 8)) - n) & 0xFFFF
+        index = n + (delta - 0x10000 if delta >= 0x8000 else delta)
+        if index == n and not self.future:  # the usual case: the next frame, in order
+            self.frames += 1
+            self._push_raw(data)
+        else:
+            self.store(index, self._values(data))
+
+    def store(self, index: int, values: ArrayF) -> None:
+        """File the samples of a frame whose first sample is ``index`` (any order)."""
         if self.raw:
             self.materialize()
         self.frames += 1
@@ -148,28 +193,263 @@ class InStream:
         while self.n in self.future:
             self._append(self.future.pop(self.n))
 
-    def _append(self, values: npt.NDArray[np.float64]) -> None:
-        append_samples(self, values)
+    # -- reading -----------------------------------------------------------------------------
+    def horizon_ns(self) -> int:
+        if self.end_ns is not None:
+            return max(self.n * self.period_ns, self.end_ns) + self.latency_ns
+        return self.n * self.period_ns + self.latency_ns
+
+    def sample(self, t_ns: npt.ArrayLike) -> ArrayF:
+        if self.raw:
+            self.materialize()
+        # row of sample floor((t − latency)/T) in data, which holds the value before sample 0
+        # in row 0: floor((t − latency + T)/T); rows below 0 read row 0, rows past n (an ended
+        # producer) the last one
+        t = np.asarray(t_ns, dtype=np.int64)
+        n = self.n
+        if t.size <= SMALL_READ:
+            shift, period = self._row_shift, self.period_ns
+            rows = [(x + shift) // period for x in t.reshape(-1).tolist()]
+            hi = max(rows, default=0)
+            if hi > n and self.end_ns is None:
+                self._past_end(t, hi)
+            if hi > n or min(rows, default=0) < 0:
+                rows = [0 if r < 0 else n if r > n else r for r in rows]
+            return self.data.take(rows, axis=0)
+        row = (t + self._row_shift) // self.period_ns
+        if self.end_ns is None and int(row.max()) > n:
+            self._past_end(t, int(row.max()))
+        return self.data[: n + 1].take(row, axis=0, mode="clip")
+
+    def _past_end(self, t: npt.NDArray[np.int64], row: int) -> None:
+        raise StreamReadError(
+            f"device read {self.wire.name!r} at t={int(np.max(t))} ns, sample {row - 1}, "
+            f"but only {self.n} samples are held (device read past t_end: a device bug)")
+
+    def at(self, t_ns: int) -> ArrayF:
+        if self.raw:
+            self.materialize()
+        idx = (t_ns - self.latency_ns) // self.period_ns
+        if idx >= self.n:
+            if self.end_ns is None:
+                raise StreamReadError(f"device read {self.wire.name!r} at t={t_ns} ns, sample {idx}, but only "
+                                      f"{self.n} samples are held (device read past t_end: a device bug)")
+            idx = self.n - 1
+        return self.data[max(idx, -1) + 1].copy()
+
+    # -- the end -----------------------------------------------------------------------------
+    def end(self, t_ns: int) -> None:
+        if self.future:
+            # Frames after a gap arrived but the gap never filled: in virtual time that is a
+            # lost frame, and holding the last value would be a silently wrong result.
+            raise LostSamples(self.wire.name, self.n, min(self.future) - 1)
+        self.end_ns = t_ns
+
+    def counts(self) -> dict[str, int]:
+        return {"samples": self.n, "frames": self.frames, "duplicates": self.duplicates,
+                "reordered": self.reordered, "gaps_open": len(self.future)}
+
+
+@dataclass
+class ArrivalStamp:
+    """When the frame being filed arrived (``CLOCK_MONOTONIC`` ns), and the run's epoch (None before it is known).
+
+    Owned by the real-time runtime, which sets ``ns`` before it hands a frame over; read
+    by its :class:`LatestValueStore` s to measure each frame's link latency.
+    """
+
+    ns: int = 0
+    epoch_ns: int | None = None
+
+
+def int_series(a: array[int]) -> npt.NDArray[np.int64]:
+    """An ``array('q')`` of measurements as an int64 array (a view, no copy)."""
+    return np.frombuffer(a, dtype=np.int64) if len(a) else np.zeros(0, dtype=np.int64)
+
+
+class LatestValueStore(SampleBuffer):
+    """Real time: one input wire's received samples, the last value held over gaps and for samples not yet received."""
+
+    def __init__(self, wire: StreamWire, arrival: ArrivalStamp) -> None:
+        super().__init__(wire)
+        self.arrival = arrival
+        self.counter = SampleCounter()
+        self.latency_ns_series: array[int] = array("q")
+        self.stale_reads = 0
+        self.late_frames = 0  # arrived after a later frame: their samples were already held over
+        self.held_samples = 0  # samples never received, held at the last value
+
+    @property
+    def duplicates(self) -> int:
+        return self.counter.duplicated
+
+    @property
+    def reordered(self) -> int:
+        return self.counter.reordered
+
+    def receive(self, data: bytes | bytearray) -> None:
+        if len(data) < self.need:
+            self.codec.decode(data)  # raises FrameError naming the wire and the lengths
+        index = self.counter.accept(data[0] | (data[1] << 8), self.shape[0])
+        epoch = self.arrival.epoch_ns
+        if epoch is not None:
+            self.latency_ns_series.append(self.arrival.ns - epoch - index * self.period_ns)
+        if index == self.n:  # the usual case: the next frame, in order
+            self.frames += 1
+            self._push_raw(data)
+        else:
+            self.store(index, self._values(data))
+
+    def store(self, index: int, values: ArrayF) -> None:
+        """File the samples of a frame whose first sample is ``index``: hold gaps, drop late frames."""
+        if self.raw:
+            self.materialize()
+        self.frames += 1
+        if index < self.n:
+            self.late_frames += 1
+            return
+        if index > self.n:
+            gap = index - self.n
+            self._append(np.repeat(self.data[self.n][None, :], gap, axis=0))  # hold the last value
+            self.held_samples += gap
+        self._append(values)
+
+    def horizon_ns(self) -> int:
+        return INF  # nothing waits in real time
+
+    def read(self, idx: npt.NDArray[np.int64]) -> ArrayF:
+        """Values of samples ``idx``: zero before the first, the latest one for those not received."""
+        if self.raw:
+            self.materialize()
+        n = self.n
+        if idx.size and int(idx.max()) >= n:
+            self.stale_reads += int(np.count_nonzero(idx >= n))
+        # row idx + 1 of data, clipped to [0, n]: zero before the first, the latest after it
+        return self.data[: n + 1].take(idx + 1, axis=0, mode="clip")
+
+    def sample(self, t_ns: npt.ArrayLike) -> ArrayF:
+        t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
+        if t.size > SMALL_READ:
+            return self.read((t - self.latency_ns) // self.period_ns)
+        if self.raw:
+            self.materialize()
+        n, shift, period = self.n, self._row_shift, self.period_ns
+        rows = [(x + shift) // period for x in t.tolist()]  # sample index + 1
+        if rows and (max(rows) > n or min(rows) < 0):
+            stale = sum(1 for r in rows if r > n)
+            self.stale_reads += stale
+            rows = [0 if r < 0 else n if r > n else r for r in rows]
+        return self.data.take(rows, axis=0)
+
+    def at(self, t_ns: int) -> ArrayF:
+        if self.raw:
+            self.materialize()
+        idx = (t_ns - self.latency_ns) // self.period_ns
+        if idx >= self.n:
+            self.stale_reads += 1
+            idx = self.n - 1
+        return self.data[max(idx, -1) + 1].copy()
+
+    def end(self, t_ns: int) -> None:
+        self.end_ns = t_ns  # gaps are already held over
+
+    def counts(self) -> dict[str, int]:
+        return {"samples": self.n, "frames": self.frames, "duplicates": self.duplicates,
+                "reordered": self.reordered, "gaps_open": 0}
+
+    def latencies_ns(self) -> npt.NDArray[np.int64]:
+        """Link latency of every frame filed after the epoch: arrival − (epoch + first sample · T), ns."""
+        return int_series(self.latency_ns_series)
+
+
+#: Blocks of up to this many values (samples × channels) are encoded in plain Python: on
+#: the few samples of one servo period that is several times cheaper than numpy's per-call cost.
+SMALL_BLOCK_VALUES = 16
 
 
 @dataclass
 class OutStream:
+    """One output wire: samples the device emitted, packed into frames once a frame is complete.
+
+    ``take_frames`` encodes every complete frame pending, all at once (one servo period's
+    worth per call): counts = ``rint(value · counts_per_unit)`` as the converter does
+    (:meth:`protocols.frames.StreamCodec.to_counts`), clipped at the rails (then saturated);
+    each frame is the 16-bit index of its first sample, the counts, and CAN FD padding.
+    """
+
     wire: StreamWire
     codec: StreamCodec
     bus: can.BusABC
-    pending: list[npt.NDArray[np.float64]] = field(default_factory=list)
+    pending: list[ArrayF] = field(default_factory=list)
     pending_n: int = 0
     next_index: int = 0  # index of the first pending sample
     saturated: int = 0
 
     def __post_init__(self) -> None:
+        w = self.wire
         self.dlc = self.codec.dlc
         self.is_fd = self.codec.is_fd
-        self.pad = b"\x00" * (self.dlc - self.wire.payload_bytes)
+        self.pad = b"\x00" * (self.dlc - w.payload_bytes)
         self.counts_per_unit, self.count_lo, self.count_hi = self.codec.count_range()
-        self.samples_per_frame = self.wire.samples_per_frame
-        self.period_ns = self.wire.period_ns
+        self.samples_per_frame = w.samples_per_frame
+        self.period_ns = w.period_ns
+        self.values_per_frame = w.samples_per_frame * len(w.channels)
+        self._symmetric = self.count_lo == -self.count_hi - 1  # two's complement: one |x| test
+        # index, counts, padding: one struct per frame for the small-block path
+        self._frame = struct.Struct("<H" + np.dtype(w.dtype).char * self.values_per_frame + "x" * len(self.pad))
 
     def end_time_ns(self) -> int:
         """Samples with time < this have been emitted."""
         return (self.next_index + self.pending_n) * self.wire.period_ns
+
+    def take_frames(self) -> tuple[list[bytes], bool]:
+        """The data bytes of every complete frame pending (removed from ``pending``), and whether
+        a value was clipped at the converter's rails."""
+        spf = self.samples_per_frame
+        pending = self.pending
+        block = np.concatenate(pending) if len(pending) > 1 else pending[0]
+        n_frames = len(block) // spf
+        full = n_frames * spf
+        part = block if full == len(block) else block[:full]
+        first = self.next_index
+        frames = self._pack_small(part, first, n_frames) if part.size <= SMALL_BLOCK_VALUES else None
+        saturated = False
+        if frames is None:
+            frames, saturated = self._pack(part, first, n_frames)
+        self.next_index = first + full
+        rest = block[full:]
+        self.pending = [rest] if len(rest) else []
+        self.pending_n = len(rest)
+        return frames, saturated
+
+    def _pack_small(self, part: ArrayF, first: int, n_frames: int) -> list[bytes] | None:
+        """Python floats: the same IEEE product and round-half-even as numpy's ``rint``; None
+        if a value is not finite or off the rails (the general path saturates it)."""
+        flat = part.ravel().tolist()
+        k = self.counts_per_unit
+        try:
+            vals = [round(x * k) for x in flat] if k != 1.0 else [round(x) for x in flat]
+        except (ValueError, OverflowError):  # NaN, inf
+            return None
+        if not (self.count_lo <= min(vals) and max(vals) <= self.count_hi):
+            return None
+        pack, per, spf = self._frame.pack, self.values_per_frame, self.samples_per_frame
+        return [pack((first + j * spf) & 0xFFFF, *vals[j * per:(j + 1) * per]) for j in range(n_frames)]
+
+    def _pack(self, part: ArrayF, first: int, n_frames: int) -> tuple[list[bytes], bool]:
+        # StreamCodec.to_counts inlined for the in-range case (the same rint and limits)
+        k = self.counts_per_unit
+        raw = np.rint(part * k) if k != 1.0 else np.rint(part)
+        if self._symmetric:
+            ok = float(np.abs(raw).max()) <= self.count_hi  # NaN compares False
+        else:
+            ok = self.count_lo <= raw.min() and raw.max() <= self.count_hi
+        if ok:
+            counts, saturated = raw, False
+        else:
+            counts, saturated = self.codec.to_counts(part)
+        payload = counts.astype(self.wire.dtype).tobytes()
+        size = len(payload) // n_frames
+        spf, pad = self.samples_per_frame, self.pad
+        return [((first + j * spf) & 0xFFFF).to_bytes(2, "little") + payload[j * size:(j + 1) * size] + pad
+                for j in range(n_frames)], saturated
