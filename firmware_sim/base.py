@@ -113,6 +113,7 @@ class Param:
             return "true or false"
         if isinstance(self.default, str):
             return "text"
+
         def bound(v: float) -> str:
             return str(int(v)) if isinstance(self.default, int) and float(v).is_integer() else f"{v:g}"
 

@@ -27,9 +27,14 @@ def _requirement_name(req: str) -> str:
     return re.sub(r"[-_.]+", "-", m.group(0)).lower()
 
 
+#: Modules that only pytest imports (the pytest11 plugin): their imports count as a feature's.
+PYTEST_PLUGINS = {REPO / (m.replace(".", "/") + ".py")
+                  for m in PYPROJECT["project"]["entry-points"].get("pytest11", {}).values()}
+
+
 def _third_party_imports() -> tuple[set[str], set[str]]:
     """Top-level module names of third-party imports in the installed packages:
-    (imported when a module is imported, imported only inside a function)."""
+    (imported when a module is imported, imported only inside a function or by pytest's plugin)."""
     ours = set(PACKAGES)
     at_import: set[str] = set()
     deferred: set[str] = set()
@@ -38,7 +43,7 @@ def _third_party_imports() -> tuple[set[str], set[str]]:
             tree = ast.parse(path.read_text(), str(path))
             nested: set[int] = set()
             for fn in ast.walk(tree):
-                if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef):
+                if isinstance(fn, ast.FunctionDef | ast.AsyncFunctionDef) or path in PYTEST_PLUGINS:
                     nested.update(id(n) for n in ast.walk(fn) if n is not fn)
             for node in ast.walk(tree):
                 names: list[str] = []

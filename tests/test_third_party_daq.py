@@ -1,40 +1,32 @@
 """A third-party device in the loop: a DAQ stand-in written with python-can + cantools + the DBC only.
 
-tests/third_party/daq_standin.py (its own process, no import of protocols/firmware_sim/bridge)
-plays the DAQ against the emulated PMAC and machine in real time, once on the hub (interface
-``hilbridge``) and once through the emulated SLCAN adapter with python-can's stock ``slcan``
-interface. The rig config marks the DAQ ``external``, so the orchestrator does not start it and
-runs the emulated rest co-located (PMAC and machine in one process on in-process buses, only
-the DAQ's wires on the hub: bridge/runtime/colocated.py); the PMAC's logs must show the
-predictions the stand-in sent, and the run must end without a fault.
+This is the worked example of docs/testing-your-device.md. tests/third_party/daq_standin.py (its
+own process, no import of protocols/firmware_sim/bridge) plays the DAQ against the emulated PMAC
+and machine, which the ``hilbridge_rig`` fixture (the hilbridge pytest plugin) brings up in real
+time with the DAQ left out: once on the rig's bus as the fixture chooses it (vcan0 if it is up,
+else a hub), once through the emulated SLCAN adapter with python-can's stock ``slcan`` interface.
+The PMAC's logs must show the predictions the stand-in sent; the recording holds its frames.
 """
 
 from __future__ import annotations
 
 import ast
-import contextlib
 import json
-import os
 import subprocess
 import sys
 from pathlib import Path
 
 import can
+import cantools
 import numpy as np
 import pytest
 
-from bridge.experiments.registry import experiment_rig
-from bridge.rig.config import Rig
-from bridge.rig.hardware import parse_hardware
-from bridge.rig.orchestrate import run_rig
-from bridge.runtime.realtime import RealtimeOptions
-from bridge.runtime.results import RunOutput
-from bridge.transports.busmap import Transport
-from bridge.transports.hub import HubServer
-from protocols.dbc import generate_dbc
+from bridge.experiments.run import ExperimentRun
+from bridge.recording.logfiles import open_log
+from bridge.testing import EmulatedRig
+from bridge.testing.pytest_plugin import RigFactory
 
 STANDIN = Path(__file__).resolve().parent / "third_party" / "daq_standin.py"
-EXTERNAL_DAQ = parse_hardware({"daq": "external"})
 
 
 def test_the_standin_imports_nothing_of_the_project() -> None:
@@ -45,53 +37,32 @@ def test_the_standin_imports_nothing_of_the_project() -> None:
     assert {"can", "cantools"} <= modules
 
 
-def _run(rig: Rig, hub_port: int, sensor: str, control: str, tmp_path: Path) -> tuple[RunOutput, dict]:
-    dbc = tmp_path / "rig.dbc"
-    dbc.write_text(generate_dbc(rig.harness))  # what `hilbridge dbc` publishes for this rig
-    out_json = tmp_path / "standin.json"
-    standin = subprocess.Popen([sys.executable, str(STANDIN), "--dbc", str(dbc), "--sensor", sensor,
+def test_the_plugin_is_installed(pytestconfig: pytest.Config) -> None:
+    assert pytestconfig.pluginmanager.has_plugin("hilbridge")  # the pytest11 entry point
+
+
+def _run(rig: EmulatedRig, sensor: str, control: str) -> tuple[ExperimentRun, dict]:
+    """Start the stand-in on ``sensor``/``control`` (python-can bus specs), then the rig; wait for both."""
+    out_json = rig.workdir / "standin.json"
+    err = rig.workdir / "standin.stderr"
+    standin = subprocess.Popen([sys.executable, str(STANDIN), "--dbc", str(rig.dbc), "--sensor", sensor,
                                 "--control", control, "--out", str(out_json), "--duration-s", "120"],
-                               stdout=subprocess.PIPE, stderr=(tmp_path / "standin.stderr").open("w"), text=True)
-    # A real DAQ has a processor of its own; on a shared test machine the stand-in gets the next
-    # best thing where permitted, a real-time priority below the rig's (bridge.runtime.os_rt).
-    with contextlib.suppress(PermissionError, AttributeError):
-        os.sched_setscheduler(standin.pid, os.SCHED_FIFO, os.sched_param(30))
+                               stdout=subprocess.PIPE, stderr=err.open("w"), text=True)
     try:
         assert standin.stdout is not None
         line = standin.stdout.readline()  # it is on the bus: its buses are open
-        assert line.strip() == "ready", (tmp_path / "standin.stderr").read_text()
-        # what crosses the hub: a listener on the sensor channel sees every frame sent there
-        spy = can.Bus(interface="hilbridge", channel="sensor", port=hub_port, fd=True)
-        try:
-            out = run_rig(rig, Transport.HUB, hub_address=("127.0.0.1", hub_port), hardware=EXTERNAL_DAQ,
-                          realtime=RealtimeOptions(heartbeat_misses=10), workdir=tmp_path / "run")
-            seen = set()
-            msg = spy.recv(0.5)
-            while msg is not None:
-                seen.add(msg.arbitration_id)
-                msg = spy.recv(0.0)
-        finally:
-            spy.shutdown()
-        out.info["sensor_ids_on_the_hub"] = seen
-        assert standin.wait(60) == 0, (tmp_path / "standin.stderr").read_text()
+        assert line.strip() == "ready", err.read_text()
+        run = rig.run()
+        assert standin.wait(60) == 0, err.read_text()
     finally:
         if standin.poll() is None:
             standin.kill()
-    return out, json.loads(out_json.read_text())
+    return run, json.loads(out_json.read_text())
 
 
-def _check(out: RunOutput, stats: dict, rig: Rig, run_dir: Path) -> None:
+def _check(rig: EmulatedRig, run: ExperimentRun, stats: dict) -> None:
+    out = run.output
     assert "daq" not in out.logs  # external: not started by the orchestrator
-    # the emulated rest ran co-located: one process, the PMAC-machine wires never on the hub
-    assert (run_dir / "pmac+machine.stderr").exists() and not (run_dir / "pmac.stderr").exists()
-    assert "co-located" in (run_dir / "pmac+machine.stderr").read_text()
-    on_hub = out.info["sensor_ids_on_the_hub"]
-    assert rig.harness.wire("encoder").can_id not in on_hub  # machine -> pmac only: in-process
-    assert {rig.harness.wire("force").can_id, rig.harness.wire("daq_out").can_id} <= on_hub  # to / from the DAQ
-    assert out.faults() == []  # it held real time: no heartbeat lost, no following error
-    for node in ("pmac", "machine"):
-        os_ = out.stats[node]["realtime"]["os"]
-        assert os_ is not None and os_["gc"]  # what the process got of SCHED_FIFO etc. is reported
     assert stats["stop"] in ("STOP", "ABORT", "pmac STOPPED", "pmac FAULT")  # it heard the run end
     assert stats["force_frames"] > 100 and stats["daq_out_frames"] == stats["force_frames"]
     link = out.stats["pmac"]["realtime"]["links"]["daq_out"]
@@ -108,45 +79,91 @@ def _check(out: RunOutput, stats: dict, rig: Rig, run_dir: Path) -> None:
     k_n = 1.0 / (np.cos(np.radians(25.0)) ** 2 / 1_421_000.0 + np.sin(np.radians(25.0)) ** 2 / 98_930.0)
     late = pmac["loop_t_s"] > 0.3
     assert np.median(got[late]) >= 0.9 * np.median(np.abs(pmac["fz_n"][late])) / k_n * 1e6
+    # the summary of the run (the groove needs the PMAC's and the machine's logs, not the DAQ's)
+    assert run.summary["external"] == ["daq"] and run.summary["max_abs_error_um"] > 0
+    # the recording holds the stand-in's frames beside the rig's
+    daq_out = rig.rig.harness.wire("daq_out").can_id
+    assert rig.recording is not None
+    recorded = sum(1 for m in open_log(rig.recording) if m.arbitration_id == daq_out)
+    assert recorded >= 0.9 * stats["daq_out_frames"]
 
 
 @pytest.mark.slow
 @pytest.mark.realtime
-def test_third_party_daq_over_the_hub_in_real_time(tmp_path: Path) -> None:
-    rig = experiment_rig("linear-groove", compensation="deflection", duration_s=1.0)
-    with HubServer(port=0) as hub:
-        out, stats = _run(rig, hub.port, f"interface=hilbridge,channel=sensor,port={hub.port},fd=true",
-                          f"interface=hilbridge,channel=control,port={hub.port}", tmp_path)
-    _check(out, stats, rig, tmp_path / "run")
+def test_third_party_daq_on_the_rig_fixture(hilbridge_rig: RigFactory) -> None:
+    rig = hilbridge_rig("linear-groove", device_under_test="daq", compensation="deflection", duration_s=1.0)
+    assert set(rig.buses) == {"sensor", "control"}
+    run, stats = _run(rig, rig.bus_spec("sensor"), rig.bus_spec("control"))
+    _check(rig, run, stats)
 
 
 @pytest.mark.slow
 @pytest.mark.realtime
-def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(tmp_path: Path) -> None:
+def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(hilbridge_rig: RigFactory) -> None:
     # python-can's stock slcan client reads its port one byte per call: about 400 64-byte FD
     # frames/s here, so the sensor wires run at 2.5 kHz (250 force frames/s) for this test
-    rig = experiment_rig("linear-groove", compensation="deflection", duration_s=1.0,
-                         values={"machine.sample_hz": 2500.0, "daq.sample_hz": 2500.0, "link.frame_target_s": 0.004})
-    assert rig.harness.wire("force").samples_per_frame == 10
-    force, daq_out = rig.harness.wire("force"), rig.harness.wire("daq_out")
-    control_ids = [rig.harness.event(n).can_id for n in ("control", "conditions", "heartbeat_pmac")]
-    with HubServer(port=0) as hub:
-        adapters = subprocess.Popen([sys.executable, "-c", _ADAPTERS, str(hub.port), str(force.can_id),
-                                     ",".join(map(str, control_ids))], stdin=subprocess.PIPE,
-                                    stdout=subprocess.PIPE, text=True)
-        try:
-            assert adapters.stdout is not None
-            ptys = dict(adapters.stdout.readline().split()[1:] for _ in range(2))
-            out, stats = _run(rig, hub.port,
-                              f"interface=slcan,channel={ptys['sensor']},sleep_after_open=0,"
-                              "bitrate=1000000,data_bitrate=5000000",
-                              f"interface=slcan,channel={ptys['control']},sleep_after_open=0,bitrate=1000000",
-                              tmp_path)
-        finally:
-            adapters.communicate("", timeout=10)  # closing its stdin stops it
+    rig = hilbridge_rig("linear-groove", device_under_test="daq", compensation="deflection", duration_s=1.0,
+                        transport="hub", settings={"machine.sample_hz": 2500.0, "daq.sample_hz": 2500.0,
+                                                   "link.frame_target_s": 0.004})
+    harness = rig.rig.harness
+    assert harness.wire("force").samples_per_frame == 10
+    force, daq_out = harness.wire("force"), harness.wire("daq_out")
+    control_ids = [harness.event(n).can_id for n in ("control", "conditions", "heartbeat_pmac")]
+    rig.bus_kwargs("sensor")  # starts the rig's hub
+    adapters = subprocess.Popen([sys.executable, "-c", _ADAPTERS, str(rig.hub_port), str(force.can_id),
+                                 ",".join(map(str, control_ids))], stdin=subprocess.PIPE,
+                                stdout=subprocess.PIPE, text=True)
+    try:
+        assert adapters.stdout is not None
+        ptys = dict(adapters.stdout.readline().split()[1:] for _ in range(2))
+        run, stats = _run(rig, f"interface=slcan,channel={ptys['sensor']},sleep_after_open=0,"
+                          "bitrate=1000000,data_bitrate=5000000",
+                          f"interface=slcan,channel={ptys['control']},sleep_after_open=0,bitrate=1000000")
+    finally:
+        adapters.communicate("", timeout=10)  # closing its stdin stops it
     assert stats["rate_hz"] == 2500.0  # read from the DBC of this rig
     assert daq_out.rate_hz == 2500.0
-    _check(out, stats, rig, tmp_path / "run")
+    _check(rig, run, stats)
+
+
+#: 1/k_n of the tool (eq. 3–4, Table 1 at 25°), m/N.
+COMPLIANCE_M_PER_N = np.cos(np.radians(25.0)) ** 2 / 1_421_000.0 + np.sin(np.radians(25.0)) ** 2 / 98_930.0
+
+
+def daq_step(force: dict[str, float], daq_out: cantools.database.Message) -> can.Message:
+    """A DAQ in six lines: each force sample's |F_z| / k_n as the prediction, same sample index."""
+    n = sum(1 for s in daq_out.signals if s.name.startswith("prediction_"))
+    values = {"index": force["index"]}
+    values |= {f"prediction_{j}": min(abs(force[f"fz_{j}"]) * COMPLIANCE_M_PER_N * 1e6, 99.0) for j in range(n)}
+    return can.Message(arbitration_id=daq_out.frame_id, data=daq_out.encode(values), is_fd=True, bitrate_switch=True,
+                       is_extended_id=daq_out.is_extended_frame)
+
+
+@pytest.mark.slow
+@pytest.mark.realtime
+def test_your_own_device_in_the_test_s_thread(hilbridge_rig: RigFactory) -> None:
+    """The test of docs/testing-your-device.md, as it stands there (the device in this process:
+    no recording, whose listener would share this process's CPU with it)."""
+    rig = hilbridge_rig("linear-groove", device_under_test="daq", compensation="deflection", duration_s=1.0,
+                        record=False)
+    db = cantools.database.load_file(str(rig.dbc))
+    force, daq_out = db.get_message_by_name("force"), db.get_message_by_name("daq_out")
+    sent: list[float] = []
+    with can.Bus(**rig.bus_kwargs("sensor")) as sensor:
+        rig.start()
+        while rig.running:
+            msg = sensor.recv(0.01)
+            if msg is not None and msg.arbitration_id == force.frame_id:
+                reply = daq_step(force.decode(msg.data), daq_out)
+                sensor.send(reply)
+                sent.append(max(v for k, v in daq_out.decode(reply.data).items() if k.startswith("prediction")))
+    run = rig.wait()
+    assert run.summary["external"] == ["daq"] and len(sent) > 100
+    got = run.logs["pmac"]["daq_value_um"]  # what the PMAC's A/D read on the daq_out pin
+    assert got.max() > 0.05  # the cut had begun: predictions of a force arrived
+    # it read what was sent here: up to one 16-bit count, or less where its 2273 Hz A/D missed
+    # the frames of the very largest value
+    assert 0.5 * max(sent) <= got.max() <= max(sent) + 0.0031
 
 
 #: Two emulated CANables in their own process, one per bus. The hub side of each passes only

@@ -7,8 +7,12 @@ import itertools
 import logging
 import sys
 import warnings
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import TextIO
+
+import can
+from tqdm import tqdm
 
 from bridge.cli.common import config_arg, fail, harness_or_fail
 from bridge.recording.logfiles import (
@@ -41,6 +45,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                         "a bus is that bus; others are looked up by ID)")
     c.add_argument("--strict", action="store_true", help="stop at the first frame that does not decode")
     c.add_argument("--list-signals", action="store_true", help="list the column names and units, then exit")
+    c.add_argument("--quiet", action="store_true", help="no progress (shown on a terminal's stderr otherwise)")
     c.set_defaults(func=cmd_decode)
 
 
@@ -113,7 +118,7 @@ def _decode_to_output(args: argparse.Namespace, harness: Harness, columns: list[
     from bridge.recording.mcap_io import McapFormatError
 
     try:
-        log = iter(open_log(args.file, args.input_format))
+        log = iter(_counted(open_log(args.file, args.input_format), args.file.name, args.quiet))
         first = next(log, None)  # a file that cannot be read at all fails here, before any output
         messages = log if first is None else itertools.chain((first,), log)
         rows = decode_rows(messages, harness, columns, bus_map=bus_map, strict=args.strict, stats=stats)
@@ -136,6 +141,26 @@ def _decode_to_output(args: argparse.Namespace, harness: Harness, columns: list[
         print(f"hilbridge decode: skipped {sum(stats.skipped.values())} frames: {detail}", file=sys.stderr)
     print(f"hilbridge decode: {stats.frames} frames -> {stats.rows} rows", file=sys.stderr)
     return 0
+
+
+#: Frames between two updates of the progress count (keeps its cost out of the decode loop).
+_PROGRESS_EVERY = 4096
+
+
+def _counted(messages: Iterable[can.Message], name: str, quiet: bool) -> Iterator[can.Message]:
+    """``messages``, counting them on stderr as they are decoded (only on a terminal, not with ``--quiet``)."""
+    bar = tqdm(desc=f"decode {name}", unit=" frames", unit_scale=True, file=sys.stderr, mininterval=0.5,
+               disable=True if quiet else None)  # None: only when stderr is a terminal
+    n = 0
+    try:
+        for msg in messages:
+            yield msg
+            n += 1
+            if n % _PROGRESS_EVERY == 0:
+                bar.update(_PROGRESS_EVERY)
+        bar.update(n % _PROGRESS_EVERY)
+    finally:
+        bar.close()
 
 
 def _split_pair(item: str, flag: str) -> tuple[str, str]:
