@@ -7,6 +7,9 @@ angles in degrees unless a name says ``_rad``.
 Contents
 --------
 * :func:`normal_stiffness_n_per_m` — eq. 3–4 / Table 1.
+* :func:`compliance_matrix_m_per_n` — the tool's full 3×3 compliance (axial k_a along the
+  tilted axis, radial k_r across it): eq. 3 is its z–z entry; the x–z entry couples the
+  feed force into the z deflection.
 * :func:`depth_um_from_force`, :func:`force_n_from_depth` — the Fig. 2 fit
   ``d[µm] = 0.7783·F_n² + 1.2398·F_n`` and its inverse (the calibration of the
   machine's force magnitude and the DAQ's depth model).
@@ -52,6 +55,27 @@ def normal_stiffness_n_per_m(k_a: float, k_r: float, tilt_deg: float) -> float:
         raise ValueError(f"normal_stiffness_n_per_m: stiffnesses must be > 0 N/m, got k_a={k_a}, k_r={k_r}")
     phi = math.radians(tilt_deg)
     return 1.0 / (math.cos(phi) ** 2 / k_a + math.sin(phi) ** 2 / k_r)
+
+
+def compliance_matrix_m_per_n(k_a: float, k_r: float, tilt_deg: float, tilt_azimuth_deg: float) -> ArrayF:
+    """The tool tip's compliance C (m/N, 3×3): deflection δ = C·F for a force F on the tip.
+
+    The tool is a beam of axial stiffness k_a along its axis
+    ``u = (sin φ·cos a, sin φ·sin a, cos φ)`` (tilt φ from z, leaning toward the azimuth a
+    in the x–y plane) and radial stiffness k_r across it:
+    ``C = u·uᵀ/k_a + (I − u·uᵀ)/k_r``. Its z–z entry is eq. 3, ``cos²φ/k_a + sin²φ/k_r``
+    (= 1/:func:`normal_stiffness_n_per_m`); its x–z entry
+    ``sin φ·cos φ·cos a·(1/k_a − 1/k_r)`` is what a force along the feed adds to the z
+    deflection (eq. 3 considers the normal force only). Table 1 at 25°: C_zz = 2.383 µm/N,
+    C_xz = −3.602 µm/N.
+    """
+    if not (k_a > 0 and k_r > 0):
+        raise ValueError(f"compliance_matrix_m_per_n: stiffnesses must be > 0 N/m, got k_a={k_a}, k_r={k_r}")
+    phi, az = math.radians(tilt_deg), math.radians(tilt_azimuth_deg)
+    u = np.array([math.sin(phi) * math.cos(az), math.sin(phi) * math.sin(az), math.cos(phi)])
+    uu = np.outer(u, u)
+    out: ArrayF = uu / k_a + (np.eye(3) - uu) / k_r
+    return out
 
 
 def depth_um_from_force(F_n: npt.ArrayLike) -> ArrayF:
@@ -237,7 +261,7 @@ def flute_reach_um(
 
 
 def solve_coupled_force_n(
-    nominal_depth_um: npt.ArrayLike, force_factor: npt.ArrayLike, compliance_um_per_n: float
+    nominal_depth_um: npt.ArrayLike, force_factor: npt.ArrayLike, compliance_um_per_n: npt.ArrayLike
 ) -> ArrayF:
     """Normal force F (N) when the deflection it causes reduces the depth it cuts.
 
@@ -254,7 +278,7 @@ def solve_coupled_force_n(
     ok = (dn > 0) & (rho > 0)
     r = np.where(ok, rho, 1.0)
     a = FIG2_A_UM_PER_N2 / (r * r)
-    b = FIG2_B_UM_PER_N / r + compliance_um_per_n
+    b = FIG2_B_UM_PER_N / r + np.asarray(compliance_um_per_n, dtype=np.float64)
     d = np.where(ok, dn, 0.0)
     return np.where(ok, 2.0 * d / (b + np.sqrt(b * b + 4.0 * a * d)), 0.0)
 
@@ -263,12 +287,14 @@ class CoupledCut:
     """The exact depth/deflection coupling of every flute, tabulated for fast lookup.
 
     Flute j at nominal slot depth ``d_n`` (surface − slide z, µm) cuts the depth
-    ``d_j = d_n + reach_j − F_j·c`` (c = 10⁶/k µm/N: the tool deflects by its force at
-    the slot bottom) with the force ``F_j = ρ_j(d_j)·F_fig2(d_j)``, where
+    ``d_j = d_n + reach_j − F_j·c(d_j)`` (c in µm/N: the tip's z deflection per newton of
+    z force at the slot bottom, a constant 10⁶/k or, given per depth on the
+    ``share_depth_um`` grid, the deflection of the whole force vector of the bottom pass
+    per newton of its z component) with the force ``F_j = ρ_j(d_j)·F_fig2(d_j)``, where
     ``ρ_j(d) = c_j(d)·g_b(d)``: the chip factor ``c_j = w(d)·h_j/h_ref + 1 − w(d)``
     (w the eq. 1–2 chip share) times the bottom-pass value of the time shape. For ρ
     frozen this is the quadratic of :func:`solve_coupled_force_n`; :meth:`solve`
-    re-evaluates ρ at the solved depth until the depth changes by < 1e-9 µm.
+    re-evaluates ρ (and c) at the solved depth until the depth changes by < 1e-9 µm.
 
     :meth:`lookup` interpolates the solution, tabulated on a grid of nominal depths
     (fine near first contact), linearly in d and in each flute's chip between cached
@@ -277,12 +303,13 @@ class CoupledCut:
     """
 
     def __init__(self, share_depth_um: ArrayF, share: ArrayF, bottom: ArrayF, reach_um: ArrayF,
-                 compliance_um_per_n: float, h_ref_um: float, *, fine_step_um: float = 0.05,
+                 compliance_um_per_n: float | ArrayF, h_ref_um: float, *, fine_step_um: float = 0.05,
                  fine_to_um: float = 10.0, coarse_step_um: float = 0.5, max_depth_um: float = 250.0,
                  chip_step_um: float = 0.25, max_columns: int = 64) -> None:
         self.d_tab, self.share, self.bottom = share_depth_um, share, bottom
         self.reach_um = np.asarray(reach_um, dtype=np.float64)
-        self.compliance = compliance_um_per_n
+        #: z deflection per newton of bottom z force (µm/N), on the ``d_tab`` grid
+        self.compliance = np.broadcast_to(np.asarray(compliance_um_per_n, dtype=np.float64), self.d_tab.shape)
         self.h_ref_um = h_ref_um
         # nominal-depth grid: fine where F(d) is curved (near first contact), coarse beyond
         self.lo_um = -(float(np.max(np.abs(self.reach_um))) + 1.0)
@@ -315,8 +342,9 @@ class CoupledCut:
             w = np.interp(d_act, self.d_tab, self.share)
             c = np.where(touching, w * chips + (1.0 - w), 0.0)
             rho = c * np.interp(d_act, self.d_tab, self.bottom)
-            f_b = solve_coupled_force_n(d, rho, self.compliance)
-            new = np.where(f_b > 0, d - self.compliance * f_b, np.minimum(d, 0.0))
+            comp = np.interp(d_act, self.d_tab, self.compliance)
+            f_b = solve_coupled_force_n(d, rho, comp)
+            new = np.where(f_b > 0, d - comp * f_b, np.minimum(d, 0.0))
             done = bool(np.all(np.abs(new - d_act) < 1e-9))
             d_act = new
             if done:

@@ -97,7 +97,7 @@ _REUSED_PREFIXES = ("axis.", "loadcell.", "process.hardness", "process.youngs", 
                     "process.calibration")
 _REUSED_KEYS = ("machine.seed", "machine.sample_hz", "machine.encoder_hz", "machine.oversample",
                 "machine.log_decimation", "spindle.speed_rpm", "tool.flutes", "tool.tilt_deg", "tool.runout_um",
-                "tool.runout_phase_deg", "tool.flute_offset_um", "tool.wear_land_um", "process.bottom_flute")
+                "tool.runout_phase_deg", "tool.flute_offset_um", "tool.wear_land_um")
 
 
 def _reused() -> tuple[Param, ...]:
@@ -201,8 +201,7 @@ class LargeGrooveMachine(Device):
             self.section_before, _ = rough_cross_section_um(
                 flat, radius_um=r_rough, depth_um=LARGE_GROOVE_DEPTH_MM * 1000.0, axis_z_um=self.axis_z_um,
                 compliance_um_per_n=c_rough, flutes=self._flutes(0.0, math.cos(math.radians(self.tilt_deg))),
-                feed_per_tooth_um=self.h_ref_um, thrust=rough_thrust,
-                bottom_at_peak=p.s("process.bottom_flute") == "peak")
+                feed_per_tooth_um=self.h_ref_um, thrust=rough_thrust)
         self.flute_phase_index = np.arange(self.flutes) * (self.wave.n_angle // self.flutes)
         dt = self.tick_ns * 1e-9
         zeta, tau = p.f("loadcell.damping_ratio"), p.f("loadcell.time_constant_s")
@@ -211,7 +210,6 @@ class LargeGrooveMachine(Device):
         self.noise_rms_v = p.f("loadcell.noise_rms_v")
         self.dropout_ns = (0, 0)  # no force drop-out in this rig
         self.log_step = p.i("machine.log_decimation")
-        self.bottom_at_peak = p.s("process.bottom_flute") == "peak"
 
     def _runout(self, p: Params) -> tuple[float, float, float]:
         """(TIR µm, phase deg, flute offset µm): tool 1 from tool.*, tool 2 seeded within 8–10 µm."""
@@ -397,8 +395,6 @@ class LargeGrooveMachine(Device):
         pos, vel = self._state_at(np.array([t_ns], dtype=np.int64), inputs)
         j = self.next_pass % self.flutes
         force, depth, comp, d_nom, gamma = self._cut(pos)
-        if self.bottom_at_peak:  # the flute with the revolution's peak force generates the surface (machine.py)
-            j = int(np.argmax(force[0]))
         f_j, c_j, g = float(force[0, j]), float(comp[0, j]), float(gamma[0])
         defl = f_j * c_j
         reach = float(self.cut_flutes.reach_um[j])

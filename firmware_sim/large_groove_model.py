@@ -299,21 +299,20 @@ def flutes_at(flutes: int, runout_um: float, phase_deg: float, flute_offset_um: 
 
 def rough_cross_section_um(section: CrossSection, *, radius_um: float, depth_um: float, axis_z_um: float,
                            compliance_um_per_n: float, flutes: Flutes, feed_per_tooth_um: float,
-                           thrust: Thrust, bottom_at_peak: bool = True) -> tuple[CrossSection, ArrayF]:
+                           thrust: Thrust) -> tuple[CrossSection, ArrayF]:
     """Steady-state section a rough pass at constant depth leaves (quasi-static: no servo error).
 
     Each flute j cuts ``d_j = depth + reach_j − c·F_j`` (solved exactly), its ball centre
     sits ``c·F_j`` higher than programmed and its radius is ``R + reach_j``; the section is
-    the envelope of those circles (the Δx = 0 slice of the sphere is the largest); with
-    ``bottom_at_peak`` only the flute of the peak force cuts the surface (machine.py's
-    ``process.bottom_flute = peak``). Returns (the section, the flute thrusts in N).
+    the envelope of those circles (the Δx = 0 slice of the sphere is the largest): every
+    flute that cuts leaves its reach. Returns (the section, the flute thrusts in N).
     """
     chips = flutes.chips_um(feed_per_tooth_um)
     d_nom = np.full(chips.shape, depth_um) + flutes.reach_um
     _, f = solve_coupled_depth_um(d_nom, chips, compliance_um_per_n, thrust)
     out = section.copy()
     for j in range(chips.size):
-        if chips[j] < 0 or (bottom_at_peak and j != int(np.argmax(f))):
+        if chips[j] < 0:
             continue
         zc = -depth_um + radius_um + compliance_um_per_n * float(f[j]) - axis_z_um  # centre relative to the axis
         out.stamp(abs(zc), 0.0 if zc <= 0 else math.pi, radius_um + float(flutes.reach_um[j]))

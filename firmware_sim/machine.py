@@ -22,12 +22,18 @@ Physics (per call of :meth:`Machine.advance`, vectorised over the call)
 * **Spindle** angle ϑ(t) = ϑ_a + ω·(t − t_a); a conditions frame changes ω.
 * **Cutting** (see :mod:`firmware_sim.cutting`): flute j's normal force at the slot
   bottom is ``F_j = c_j·g_b(d)·F_fig2(d_j)`` with the slot depth
-  ``d_j = surface − (z + F_j/k_true) + reach_j`` solved exactly (quadratic);
+  ``d_j = surface − (z + δ_j) + reach_j`` solved exactly (quadratic);
   ``c_j = w·h_j/h_ref + 1 − w`` from the runout-dependent chip thickness h_j and
   the eq. 1–2 chip share w; the time shape over a revolution is
   :class:`~firmware_sim.cutting.WaveformTable` (tilted-ball engagement geometry).
-* **Groove**: at each tooth pass the ball's lower profile at the tip height
-  ``z + F_j/k_true − reach_j`` is stamped into the surface map (min envelope).
+* **Tool deflection**: the tip's z deflection is row z of the tool's compliance matrix
+  (:func:`~firmware_sim.cutting.compliance_matrix_m_per_n` from k_a, k_r, scaled to the
+  physical tool's normal stiffness) times the whole force vector: at the bottom pass
+  ``δ_j = F_j·c_b(d_j)``, ``c_b = (C_zx·g_x + C_zy·g_y + C_zz·g_z)/g_z`` with g the
+  bottom-pass shape — the feed force lifts a tool leaning along the feed.
+* **Groove**: at each tooth pass the ball's lower profile at that flute's tip height
+  ``z + δ_j − reach_j`` is stamped into the surface map: the surface left is the min
+  envelope of every pass.
 * **Load cell**: ``ωn²/(s² + 2ζωn·s + ωn²)·τs/(τs + 1)`` per axis (structure and
   charge-amplifier leakage), exact ZOH at ``oversample × sample_hz``; gain from the
   harness ``force`` wire; seeded noise and drift; optional drop-out window.
@@ -62,6 +68,7 @@ from firmware_sim.cutting import (
     ToolGeometry,
     WaveformTable,
     chip_share,
+    compliance_matrix_m_per_n,
     flute_radial_offsets_um,
     flute_reach_um,
     normal_stiffness_n_per_m,
@@ -137,17 +144,23 @@ class Machine(Device):
         Param("tool.tilt_azimuth_deg", 0.0, "deg", -180.0, 180.0,
               "direction the shank leans in the x-y plane (0 = along +x, the feed)",
               source="assumed: the thesis does not say; leaning along the feed keeps the zero-speed tip out of the cut"),
-        Param("tool.axial_stiffness_n_per_m", 1_421_000.0, "N/m", 1e3, 1e9, "axial tool stiffness k_a",
-              source="Table 1"),
-        Param("tool.radial_stiffness_n_per_m", 98_930.0, "N/m", 1e3, 1e9, "radial tool stiffness k_r",
-              source="Table 1"),
-        Param("tool.stiffness_source", "measured", "", doc="which normal stiffness the physical tool has",
+        Param("tool.axial_stiffness_n_per_m", 1_421_000.0, "N/m", 1e3, 1e9,
+              "axial tool stiffness k_a; with k_r it sets the direction dependence of the tool's compliance "
+              "(the feed force's share of the z deflection) in every stiffness mode, and the normal stiffness "
+              "too when tool.stiffness_source = model", source="Table 1"),
+        Param("tool.radial_stiffness_n_per_m", 98_930.0, "N/m", 1e3, 1e9,
+              "radial tool stiffness k_r; acts as tool.axial_stiffness_n_per_m does (k_r = k_a: an isotropic "
+              "tool, whose z deflection is F_z/k)", source="Table 1"),
+        Param("tool.stiffness_source", "measured", "", doc=(
+              "which normal stiffness the physical tool has (its compliance matrix from k_a, k_r is scaled to "
+              "it); model = eq. 4 from tool.axial/radial_stiffness_n_per_m, custom = tool.true_stiffness_n_per_m"),
               choices=("measured", "trend", "model", "custom"),
               source="Table 1 measured at 25 deg (455,120 N/m) is the default physical tool; 'trend' = Fig. 6 "
                      "(485,800 N/m, mean of two tools); 'model' = eq. 4 from k_a, k_r (419,565 N/m, what the "
                      "DAQ's stiffness model assumes); 'custom' = tool.true_stiffness_n_per_m"),
         Param("tool.true_stiffness_n_per_m", 455_120.0, "N/m", 1e3, 1e9,
-              "normal stiffness used when tool.stiffness_source = custom", source="Table 1 (measured, 25 deg)"),
+              "normal stiffness of the physical tool with tool.stiffness_source = custom (refused otherwise)",
+              source="Table 1 (measured, 25 deg)"),
         Param("tool.runout_um", 9.0, "um", 0.0, 100.0, "spindle radial runout, total indicator reading",
               source="Hood 2003 §4.3: 8-10 um"),
         Param("tool.runout_phase_deg", 70.0, "deg", -180.0, 180.0,
@@ -166,11 +179,6 @@ class Machine(Device):
               source="Fig. 2 conditions"),
         Param("process.calibration_feed_mm_per_min", 100.0, "mm/min", 0.01, 10_000.0,
               "feed rate of the Fig. 2 calibration (sets the reference feed per tooth)", source="Fig. 2 conditions"),
-        Param("process.bottom_flute", "peak", doc=(
-            "which pass sets the groove bottom: 'peak' = the flute carrying the revolution's peak force "
-            "(the most protruding flute generates the surface; the thesis's premise that the maximum force "
-            "sets the deflection, §4.3, §5.2.1); 'deepest' = every pass, deepest wins (equal flute forms)"),
-            choices=("peak", "deepest"), source="modelling choice, docs/machine-model.md"),
         Param("process.min_chip_um", 1.0, "um", 0.0, 50.0,
               "minimum chip thickness: a flute with a thinner chip ploughs (no material removed)",
               source="modelling choice: h_min ~ 0.3 x cutting-edge radius for steel (Weule et al., CIRP Annals "
@@ -259,10 +267,18 @@ class Machine(Device):
         tilt = p.f("tool.tilt_deg")
         self.k_model = normal_stiffness_n_per_m(
             p.f("tool.axial_stiffness_n_per_m"), p.f("tool.radial_stiffness_n_per_m"), tilt)
-        self.k_true = {"measured": 455_120.0, "trend": 485_800.0, "model": self.k_model,
-                       "custom": p.f("tool.true_stiffness_n_per_m")}[p.s("tool.stiffness_source")]
+        source = p.s("tool.stiffness_source")
+        k_custom = p.f("tool.true_stiffness_n_per_m")
+        if source != "custom" and k_custom != Params(self.PARAMS).f("tool.true_stiffness_n_per_m"):
+            raise ParamError(f"tool.true_stiffness_n_per_m = {k_custom:g} N/m does nothing with "
+                             f"tool.stiffness_source={source}: add --set tool.stiffness_source=custom")
+        self.k_true = {"measured": 455_120.0, "trend": 485_800.0, "model": self.k_model, "custom": k_custom}[source]
         self.compliance_um_per_n = 1e6 / self.k_true
-        self.bottom_at_peak = p.s("process.bottom_flute") == "peak"
+        # the physical tool's compliance: eq. 3's direction dependence (k_a, k_r) scaled to its
+        # normal stiffness k_true; row z gives the tip's z deflection from the whole force
+        c_shape = compliance_matrix_m_per_n(p.f("tool.axial_stiffness_n_per_m"), p.f("tool.radial_stiffness_n_per_m"),
+                                            tilt, p.f("tool.tilt_azimuth_deg"))
+        self.z_compliance_um_per_n: ArrayF = c_shape[2] * (self.compliance_um_per_n / c_shape[2, 2])
         self.min_chip_um = p.f("process.min_chip_um")
         runout = (p.f("tool.runout_um"), p.f("tool.runout_phase_deg"), p.f("tool.flute_offset_um"), tilt)
         self.offsets_um = flute_radial_offsets_um(self.flutes, *runout)
@@ -281,8 +297,12 @@ class Machine(Device):
         d_fine = np.linspace(0.0, self.wave.max_depth_um, 2001)
         share = chip_share(d_fine, self.h_ref_um, radius_um=self.radius_um,
                            wear_land_um=p.f("tool.wear_land_um"), material=self.material)
-        bottom = self.wave.per_depth(self.wave.bottom[:, 2], d_fine)
-        self.cut = CoupledCut(d_fine, share, bottom, self.reach_um, self.compliance_um_per_n, self.h_ref_um)
+        bottom = self.wave.per_depth(self.wave.bottom, d_fine)
+        # z deflection per newton of the bottom pass's z force: its x and y force deflect z too
+        self.bottom_compliance_um_per_n: ArrayF = (bottom @ self.z_compliance_um_per_n) / bottom[:, 2]
+        self._comp_depth = d_fine
+        self.cut = CoupledCut(d_fine, share, bottom[:, 2], self.reach_um, self.bottom_compliance_um_per_n,
+                              self.h_ref_um)
         # load cell: exact ZOH of the structure x charge-amp high-pass, per channel group
         dt = self.tick_ns * 1e-9
         zeta, tau = p.f("loadcell.damping_ratio"), p.f("loadcell.time_constant_s")
@@ -674,20 +694,18 @@ class Machine(Device):
         """
         # per pass in Python floats (a chunk holds 0 or 1 of them): the same operations as
         # the array form, without numpy's per-call cost on one-element arrays
-        comp, reach_um, min_chip = self.compliance_um_per_n, self._reach_list, self.min_chip_um
+        reach_um, min_chip = self._reach_list, self.min_chip_um
+        d_tab, c_tab = self._comp_depth, self.bottom_compliance_um_per_n
         pos, chips, rows = pos_um.tolist(), chips_um.tolist(), self._pass_rows
         for i, t in enumerate(pass_t.tolist()):
             j = (m_first + i) % self.flutes
-            sol_i = sol[i].tolist()  # per flute: F at the bottom, peak F, depth cut
-            # the flute with the revolution's peak force generates the bottom; the others
-            # sweep inside its envelope (or: this pass's own flute)
-            lead = int(np.argmax(sol[i, :, 0])) if self.bottom_at_peak else j
-            f_b = sol_i[lead][0]
-            bottom = pos[i][2] + f_b * comp - reach_um[lead]
-            if chips[i][lead] >= min_chip:
+            f_b, _, depth = sol[i, j].tolist()  # this pass's flute: F at the bottom, peak F, depth cut
+            # the surface left is the envelope of every pass: this flute's ball at its own tip height
+            defl = f_b * float(np.interp(depth, d_tab, c_tab))
+            bottom = pos[i][2] + defl - reach_um[j]
+            if chips[i][j] >= min_chip:
                 self._stamp_one(pos[i][0], bottom)
-            own = sol_i[j][0]  # this pass's own flute force (Fig. 12's two peaks)
-            rows.append((t * 1e-9, float(j), pos[i][0], pos[i][2], own, own * comp, sol_i[j][2], bottom, f_b))
+            rows.append((t * 1e-9, float(j), pos[i][0], pos[i][2], f_b, defl, depth, bottom))
 
     def _stamp_one(self, xp: float, bp: float) -> None:
         """Material removed = min envelope of the ball's lower profile ``R − √(R² − Δx²)``,
@@ -726,7 +744,7 @@ class Machine(Device):
         out: dict[str, npt.NDArray[np.float64]] = {}
         force = cat("force", (0, 3))
         z = cat("z_um")
-        defl = force[:, 2] * self.compliance_um_per_n
+        defl = force @ self.z_compliance_um_per_n
         out["process_t_s"] = cat("tick_t") * 1e-9
         out["force_true_n"] = force
         out["tip_z_um"] = z + defl
@@ -840,7 +858,7 @@ def _lfilter(b: ArrayF, a: ArrayF, x: ArrayF, zi: ArrayF) -> tuple[ArrayF, Array
 #: Columns of Machine._pass_rows, in order.
 _PASS_KEYS = (
     "pass_t_s", "pass_flute", "pass_x_um", "pass_z_um", "pass_force_n", "pass_deflection_um",
-    "pass_depth_um", "pass_bottom_um", "pass_bottom_force_n",
+    "pass_depth_um", "pass_bottom_um",
 )
 
 __all__ = ["Machine"]

@@ -9,7 +9,7 @@ import pytest
 from scipy import signal
 
 from firmware_sim.base import DeviceState, ParamError, Params
-from firmware_sim.cutting import chip_share, force_n_from_depth
+from firmware_sim.cutting import chip_share, compliance_matrix_m_per_n, force_n_from_depth
 from firmware_sim.machine import Machine
 from firmware_sim.testing import ArrayInputs, CollectOutputs
 from protocols.frames import Command, Conditions, Control, Mode
@@ -101,12 +101,26 @@ def test_force_follows_fig2_for_the_depth_reached(steady: Run) -> None:
     assert volts.mean() / 0.5 == pytest.approx(lg["force_true_n"][t > 1.2, 2].mean(), rel=0.02)
 
 
+def _bottom_deflection_um(m: Machine, force_n: np.ndarray, depth_um: np.ndarray) -> np.ndarray:
+    """z deflection of the tip at the bottom pass, from the tool's compliance matrix and the
+    bottom-pass force vector of the waveform (an independent path to the machine's table)."""
+    c = compliance_matrix_m_per_n(1_421_000.0, 98_930.0, 25.0, 0.0)
+    cz = c[2] * (1e6 / 455_120.0) / c[2, 2]  # scaled to the measured normal stiffness
+    shape = m.wave.per_depth(m.wave.bottom, depth_um)
+    return force_n * (shape @ cz) / shape[:, 2]
+
+
 def test_groove_bottom_is_tip_at_pass(steady: Run) -> None:
-    lg = steady.logs
-    # each pass's bottom = slide z + F/k (deflection pushes the tip up)
-    np.testing.assert_allclose(lg["pass_bottom_um"],
-                               lg["pass_z_um"] + lg["pass_force_n"] * 1e6 / 455_120, rtol=1e-12, atol=1e-9)
-    # the map is the min envelope of the ball profiles R − √(R² − Δx²) stamped at the passes
+    lg, m = steady.logs, steady.machine
+    # each pass's bottom = slide z + the tip's z deflection from the pass's whole force
+    # vector (no runout here: no reach), and the feed force lifts the tip beyond F_z/k
+    defl = _bottom_deflection_um(m, lg["pass_force_n"], lg["pass_depth_um"])
+    np.testing.assert_allclose(lg["pass_deflection_um"], defl, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(lg["pass_bottom_um"], lg["pass_z_um"] + lg["pass_deflection_um"], rtol=1e-12,
+                               atol=1e-9)
+    late = lg["pass_t_s"] > 1.2
+    assert np.all(lg["pass_deflection_um"][late] > 1.2 * lg["pass_force_n"][late] * 1e6 / 455_120)
+    # the map is the min envelope of the ball profiles R − √(R² − Δx²) stamped at every pass
     xs = lg["surface_x_mm"] * 1000
     r = 400.0
     for i in np.searchsorted(xs, lg["pass_x_um"][[-300, -200, -100]]):
@@ -114,6 +128,41 @@ def test_groove_bottom_is_tip_at_pass(steady: Run) -> None:
         near = np.abs(dx) <= 30.0
         env = np.min(lg["pass_bottom_um"][near] + r - np.sqrt(r * r - dx[near] ** 2))
         assert lg["surface_um"][i] == pytest.approx(min(env, lg["surface_before_um"][i]), abs=1e-9)
+
+
+def test_every_flute_pass_cuts_the_envelope() -> None:
+    # with runout the two flutes leave different bottoms; the groove keeps the deeper
+    # reach of every pass, whichever flute carries the larger force
+    r = run(make(), 0.8)
+    lg = r.logs
+    late = lg["pass_t_s"] > 0.6
+    f, fl, bottom = lg["pass_force_n"][late], lg["pass_flute"][late], lg["pass_bottom_um"][late]
+    assert f[fl == 0].mean() > f[fl == 1].mean()
+    low = 1.0 if bottom[fl == 1].mean() < bottom[fl == 0].mean() else 0.0
+    xs = lg["surface_x_mm"] * 1000
+    rr = 400.0
+    for k in np.flatnonzero(fl == low)[-40::10]:
+        i = int(np.searchsorted(xs, lg["pass_x_um"][late][k]))
+        dx = xs[i] - lg["pass_x_um"]
+        near = np.abs(dx) <= 30.0
+        env = np.min(lg["pass_bottom_um"][near] + rr - np.sqrt(rr * rr - dx[near] ** 2))
+        assert lg["surface_um"][i] == pytest.approx(env, abs=1e-9)
+
+
+def test_feed_force_coupling_follows_the_lean() -> None:
+    # an isotropic tool (k_a = k_r) deflects along the force: z deflection = F_z/k exactly;
+    # the Table 1 tool leaning along the feed is lifted further by the feed force, leaning
+    # against it less (C_xz·F_x changes sign with the lean)
+    iso = run(make(tool__runout_um=0.0, tool__radial_stiffness_n_per_m=1_421_000.0), 0.5)
+    ok = iso.logs["pass_force_n"] > 0.1
+    np.testing.assert_allclose(iso.logs["pass_deflection_um"][ok] / iso.logs["pass_force_n"][ok], 1e6 / 455_120,
+                               rtol=1e-12)
+    fwd = make(tool__runout_um=0.0)
+    back = make(tool__runout_um=0.0, tool__tilt_azimuth_deg=180.0)
+    d = np.array([20.0, 50.0])
+    kz = 1e6 / 455_120
+    assert np.all(np.interp(d, fwd._comp_depth, fwd.bottom_compliance_um_per_n) > 1.2 * kz)
+    assert np.all(np.interp(d, back._comp_depth, back.bottom_compliance_um_per_n) < 0.9 * kz)
 
 
 def test_fz_spectrum_peaks_at_tooth_pass(steady: Run) -> None:
@@ -155,14 +204,31 @@ def test_runout_gives_unequal_flutes() -> None:
 def test_halving_tool_stiffness_doubles_deflection() -> None:
     a = run(make(tool__stiffness_source="custom", tool__true_stiffness_n_per_m=450_000.0), 0.3)
     b = run(make(tool__stiffness_source="custom", tool__true_stiffness_n_per_m=225_000.0), 0.3)
+    # the whole compliance scales: twice the deflection per newton at every depth
+    np.testing.assert_allclose(b.machine.bottom_compliance_um_per_n, 2 * a.machine.bottom_compliance_um_per_n,
+                               rtol=1e-12)
     ok_a, ok_b = a.logs["pass_force_n"] > 0.1, b.logs["pass_force_n"] > 0.1
+    assert ok_a.any() and ok_b.any()
     ca = a.logs["pass_deflection_um"][ok_a] / a.logs["pass_force_n"][ok_a]
     cb = b.logs["pass_deflection_um"][ok_b] / b.logs["pass_force_n"][ok_b]
-    assert ok_a.any() and ok_b.any()
-    np.testing.assert_allclose(ca, 1e6 / 450_000, rtol=1e-12)
-    np.testing.assert_allclose(cb, 2 * 1e6 / 450_000, rtol=1e-12)
+    assert ca.min() > 1e6 / 450_000 and cb.min() > 2e6 / 450_000  # the feed force adds to F_z/k
     # a softer tool cuts less deep for the same slide motion
     assert b.logs["pass_depth_um"][-1] < a.logs["pass_depth_um"][-1]
+
+
+def test_stiffness_keys_act_or_are_refused() -> None:
+    # k_a and k_r set the direction dependence in every stiffness mode ...
+    for source in ("measured", "trend", "model"):
+        a = make(tool__stiffness_source=source)
+        b = make(tool__stiffness_source=source, tool__radial_stiffness_n_per_m=2 * 98_930.0)
+        assert not np.allclose(a.bottom_compliance_um_per_n, b.bottom_compliance_um_per_n), source
+    # ... and the normal stiffness only where the source is the model
+    assert make(tool__stiffness_source="model", tool__axial_stiffness_n_per_m=2e6).tool_stiffness_n_per_m != \
+        make(tool__stiffness_source="model").tool_stiffness_n_per_m
+    assert make(tool__axial_stiffness_n_per_m=2e6).tool_stiffness_n_per_m == 455_120.0
+    # a custom stiffness without the custom source would do nothing: refused, with the fix
+    with pytest.raises(ParamError, match=r"tool\.true_stiffness_n_per_m.*tool\.stiffness_source=custom"):
+        make(tool__true_stiffness_n_per_m=300_000.0)
 
 
 def test_loadcell_step_matches_lsim() -> None:
