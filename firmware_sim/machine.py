@@ -213,6 +213,10 @@ class Machine(Device):
               source="Fig. 40 (0..25 mm)"),
         Param("workpiece.touch_off_x_mm", 0.0, "mm", -1e3, 1e3, "x where the surface is z = 0 (touch-off point)",
               source="Hood 2003 §5.4.1: touch-off defines the surface"),
+        Param("workpiece.z_offset_um", 0.0, "um", -1e4, 1e4,
+              "height of the surface at the touch-off point (below 0: the part sits lower than the program "
+              "thinks; a few hundred um below = a non-cutting run, §5.6.2 Fig. 50-51)",
+              source="experiment option"),
         Param("workpiece.x_min_mm", -3.0, "mm", -1e3, 1e3, "start of the workpiece (surface map)",
               source="modelling choice: groove plus margins"),
         Param("workpiece.x_max_mm", 28.0, "mm", -1e3, 1e3, "end of the workpiece (surface map)",
@@ -387,7 +391,7 @@ class Machine(Device):
         pv = float(np.ptp(form(xs))) if ncomp else 0.0
         scale = p.f("workpiece.form_pv_um") / pv if pv > 0 else 0.0
         ref = float(form(np.array([p.f("workpiece.touch_off_x_mm") * 1000.0]))[0])
-        self.surface_before_um = (form(self.x_grid_um) - ref) * scale
+        self.surface_before_um = (form(self.x_grid_um) - ref) * scale + p.f("workpiece.z_offset_um")
         self.surface_um = self.surface_before_um.copy()
         half = math.ceil(STAMP_HALF_WIDTH_UM / self.grid_um)
         self.stencil_idx = np.arange(-half, half + 1)

@@ -1,23 +1,30 @@
-"""Regenerate docs/validation.md: the thesis side by side with the emulator.
+"""Regenerate the validation document: the thesis side by side with the emulator, over seeds.
 
-    python tools/validate.py                # every run (about 25 runs of the 12 s grooves)
-    python tools/validate.py --only lin_none lin_defl
-    python tools/validate.py --workers 2 --out out/validation
+    python tools/validate.py --seeds 10                 # every run at seeds 1..10 -> out/validation/
+    python tools/validate.py --seeds 10 --write-docs    # ... and docs/validation.md, docs/img/
+    python tools/validate.py --seeds 2 --only lin_none lin_defl
+    python tools/validate.py --seeds 10 --workers 2 --out out/validation
 
-Each run goes through the same code path as ``hilbridge run`` (virtual transport);
-results are cached per run in ``--out`` (delete it to rerun). The document and its
-plots (docs/img/validation_*.png) are written from the cached results.
+Each run goes through the same code path as ``hilbridge run … --transport virtual --seed S``;
+its metrics (computed here from the devices' logs) are cached per seed and run in ``--out``,
+keyed by a fingerprint of the simulator's source, so a cached result from other code is rerun.
+Every row of the document is measured at every seed and shown as the mean and the range;
+a target is met when the mean meets it and at least 80 % of the seeds do. The document and
+its plots (from the first seed) go to ``--out``/doc unless ``--write-docs``.
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import itertools
 import json
+import math
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -26,160 +33,476 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+#: bump when a metric computed in :func:`run_one` changes (cached results are then rerun)
+METRICS_VERSION = 2
+#: share of the seeds that must meet a target (besides the mean)
+SEED_QUORUM = 0.8
+
 DROPOUT = {"process.dropout_start_s": 8.0, "process.dropout_duration_s": 0.4}
 NOFILTER = {"pmac.daq_filter_enabled": False, "daq.filter_enabled": False}
+NOFORM = {"workpiece.form_pv_um": 0.0}
+#: the part 0.5 mm below where the program thinks it is: the §5.6.2 non-cutting runs
+AIR = {"workpiece.z_offset_um": -500.0}
+#: an isotropic tool (k_r = k_a) with the same normal stiffness: no feed-force coupling
+ISOTROPIC = {"tool.radial_stiffness_n_per_m": 1_421_000.0}
+SOFT = {"tool.stiffness_source": "custom", "tool.true_stiffness_n_per_m": 227_560.0}
+FAST = {"spindle.speed_rpm": 20_000, "pmac.spindle_rpm": 20_000}
 
-#: name -> (experiment, compensation, parameter values, duration or None)
-RUNS: dict[str, tuple[str, str, dict[str, Any], float | None]] = {
-    "lin_none": ("linear-groove", "none", {}, None),
-    "lin_pmaconly": ("linear-groove", "pmac-only", {}, None),
-    "lin_defl": ("linear-groove", "deflection", {}, None),
-    "lin_defl_improved": ("linear-groove", "deflection", {"daq.capture": "improved"}, None),
-    "lin_none_improved": ("linear-groove", "none", {"daq.capture": "improved"}, None),
-    "lin_defl_dropout": ("linear-groove", "deflection", DROPOUT, None),
-    "lin_depth": ("linear-groove", "depth", {}, None),
-    "lin_depth_dropout": ("linear-groove", "depth", DROPOUT, None),
-    "lin_depth_nofilter": ("linear-groove", "depth", {"pmac.daq_filter_enabled": False}, None),
-    "lin_depth_nofilter_dropout": ("linear-groove", "depth", {"pmac.daq_filter_enabled": False, **DROPOUT}, None),
-    "sine1_none": ("sine-groove-1", "none", {}, None),
-    "sine1_defl": ("sine-groove-1", "deflection", {}, None),
-    "sine1_defl_nofilter": ("sine-groove-1", "deflection", NOFILTER, None),
-    "sine2_none": ("sine-groove-2", "none", {}, None),
-    "sine2_defl": ("sine-groove-2", "deflection", {}, None),
-    "sine2_defl_nofilter": ("sine-groove-2", "deflection", NOFILTER, None),
-    "lin_none_soft": ("linear-groove", "none",
-                      {"tool.stiffness_source": "custom", "tool.true_stiffness_n_per_m": 227_560.0}, None),
-    "lin_none_20krpm": ("linear-groove", "none", {"spindle.speed_rpm": 20_000, "pmac.spindle_rpm": 20_000}, 4.0),
-    "lin_none_10krpm_short": ("linear-groove", "none", {}, 4.0),
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One validation run: experiment, compensation, parameter values, duration (None: the program's)."""
+
+    experiment: str
+    compensation: str
+    values: Mapping[str, Any] = field(default_factory=dict)
+    duration_s: float | None = None
+
+    def command(self) -> str:
+        sets = " ".join(f"--set {k}={_cli(v)}" for k, v in self.values.items())
+        dur = f" --duration {self.duration_s:g}" if self.duration_s else ""
+        comp = f" --compensation {self.compensation}" if self.compensation != "none" else ""
+        return f"hilbridge run {self.experiment}{comp}{dur}{' ' + sets if sets else ''}"
+
+
+def _cli(v: Any) -> str:
+    return str(v).lower() if isinstance(v, bool) else f"{v:g}" if isinstance(v, float) else str(v)
+
+
+RUNS: dict[str, RunSpec] = {
+    "lin_none": RunSpec("linear-groove", "none"),
+    "lin_pmaconly": RunSpec("linear-groove", "pmac-only"),
+    "lin_pmaconly_iso": RunSpec("linear-groove", "pmac-only", ISOTROPIC),
+    "lin_pmaconly_back": RunSpec("linear-groove", "pmac-only", {"tool.tilt_azimuth_deg": 180.0}),
+    "lin_defl": RunSpec("linear-groove", "deflection"),
+    "lin_defl_improved": RunSpec("linear-groove", "deflection", {"daq.capture": "improved"}),
+    "lin_defl_dropout": RunSpec("linear-groove", "deflection", DROPOUT),
+    "lin_depth": RunSpec("linear-groove", "depth"),
+    "lin_depth_nofilter": RunSpec("linear-groove", "depth", {"pmac.daq_filter_enabled": False}),
+    "lin_depth_nofilter_dropout": RunSpec("linear-groove", "depth", {"pmac.daq_filter_enabled": False, **DROPOUT}),
+    "sine1_none": RunSpec("sine-groove-1", "none"),
+    "sine1_defl": RunSpec("sine-groove-1", "deflection"),
+    "sine1_defl_nofilter": RunSpec("sine-groove-1", "deflection", NOFILTER),
+    "sine1_defl_noform": RunSpec("sine-groove-1", "deflection", NOFORM),
+    "sine2_none": RunSpec("sine-groove-2", "none"),
+    "sine2_defl": RunSpec("sine-groove-2", "deflection"),
+    "sine2_defl_nofilter": RunSpec("sine-groove-2", "deflection", NOFILTER),
+    "sine2_defl_noform": RunSpec("sine-groove-2", "deflection", NOFORM),
+    "air_lin": RunSpec("linear-groove", "none", AIR),
+    "air_sine2": RunSpec("sine-groove-2", "none", AIR),
+    "lin_none_soft": RunSpec("linear-groove", "none", SOFT),
+    "lin_none_20krpm": RunSpec("linear-groove", "none", FAST, 4.0),
+    "lin_none_10krpm_short": RunSpec("linear-groove", "none", {}, 4.0),
 }
 #: touch-off contact forces (N) the depth-law start transient is shown at (thesis: about 0.1 N)
 TOUCH_N = (0.1, 0.5, 1.0, 2.0)
 for _n in TOUCH_N:
-    RUNS[f"touch_depth_{_n:g}"] = ("linear-groove", "depth", {
+    RUNS[f"touch_depth_{_n:g}"] = RunSpec("linear-groove", "depth", {
         "pmac.program": "touch-off-groove", "pmac.touch_off_threshold_n": _n, "pmac.daq_filter_enabled": False}, 4.0)
 SAMPLE_RATES = (752, 1504, 2273, 5000, 10_000)
 for _hz in SAMPLE_RATES:
     # improved capture: a window of exactly one revolution, so only the sampling differs
-    RUNS[f"rate_defl_{_hz}"] = ("linear-groove", "deflection", {"daq.sample_hz": _hz, "daq.capture": "improved"},
-                                None)
+    RUNS[f"rate_defl_{_hz}"] = RunSpec("linear-groove", "deflection", {"daq.sample_hz": _hz, "daq.capture": "improved"})
 
 
-def run_one(name: str, out_dir: str) -> dict[str, Any]:
-    """One run (in a worker process): summary plus the arrays the document needs."""
-    from bridge.analysis.groove import run_data, summarize
-    from bridge.experiments.registry import EXPERIMENTS, experiment_rig
-    from bridge.rig.orchestrate import run_rig
-    from bridge.transports.busmap import Transport
+def code_fingerprint() -> str:
+    """SHA-256 (12 hex) of the simulator's source and :data:`METRICS_VERSION`."""
+    h = hashlib.sha256(f"metrics {METRICS_VERSION}".encode())
+    for pkg in ("firmware_sim", "protocols", "bridge"):
+        for f in sorted((REPO / pkg).rglob("*.py")):
+            h.update(str(f.relative_to(REPO)).encode())
+            h.update(f.read_bytes())
+    return h.hexdigest()[:12]
 
-    exp, comp, values, duration = RUNS[name]
-    rig = experiment_rig(exp, compensation=comp, values=values, duration_s=duration)
-    t0 = time.perf_counter()
-    out = run_rig(rig, Transport.VIRTUAL)
-    summary = summarize(EXPERIMENTS[exp], rig, out)
-    summary["wall_time_s"] = time.perf_counter() - t0
-    d = run_data(rig, out)
-    m, daq, pm = out.logs["machine"], out.logs["daq"], out.logs["pmac"]
-    extra: dict[str, Any] = {}
-    # captured peak vs the true per-revolution peak, over the deepest tenth of the groove
+
+# --- one run -------------------------------------------------------------------------------------
+
+
+def _window(pm: Mapping[str, np.ndarray]) -> tuple[float, float, float]:
+    """(groove start, start of its deepest tenth, groove end) in s of the PMAC loop log."""
     ig = np.flatnonzero(pm["in_groove"] > 0.5)
     t_a, t_b = float(pm["loop_t_s"][ig[0]]), float(pm["loop_t_s"][ig[-1]])
-    t_lo = t_a + 0.9 * (t_b - t_a)
+    return t_a, t_a + 0.9 * (t_b - t_a), t_b
+
+
+def _strongest_line_hz(t_s: np.ndarray, f: np.ndarray, t_from: float, t_to: float) -> float:
+    """Frequency (Hz) of the strongest line of ``f`` over [t_from, t_to) above 20 Hz (Hann window)."""
+    seg = (t_s >= t_from) & (t_s < t_to)
+    x = f[seg] - f[seg].mean()
+    dt = float(np.median(np.diff(t_s[seg])))
+    spec = np.abs(np.fft.rfft(x * np.hanning(x.size)))
+    freqs = np.fft.rfftfreq(x.size, dt)
+    band = freqs > 20.0
+    return float(freqs[band][np.argmax(spec[band])])
+
+
+def run_metrics(rig: Any, out: Any, d: Any) -> dict[str, Any]:
+    """Everything a validation row reads, measured from one run's logs (see the row definitions)."""
+    from bridge.analysis.correlation import cross_correlation_table, time_of_x
+
+    m, daq, pm = out.logs["machine"], out.logs["daq"], out.logs["pmac"]
     rpm = float(rig.params["spindle.speed_rpm"])
+    t_a, t_lo, t_b = _window(pm)
+    x: dict[str, Any] = {}
+    # captured peak vs the true per-revolution peak, over the deepest tenth of the groove
     t_true, f_true = m["process_t_s"], m["force_true_n"][:, 2]
     sel = (t_true >= t_lo) & (t_true <= t_b)
     rev = np.floor((t_true[sel] - t_lo) * rpm / 60).astype(int)
-    peaks = [f_true[sel][rev == r].max() for r in range(int(rev.max()))]
-    extra["true_peak_n"] = float(np.mean(peaks))
-    extra["true_mean_n"] = float(np.mean(f_true[sel]))
+    x["true_peak_n"] = float(np.mean([f_true[sel][rev == r].max() for r in range(int(rev.max()))]))
+    x["true_mean_n"] = float(np.mean(f_true[sel]))
     sel_d = (daq["daq_t_s"] >= t_lo) & (daq["daq_t_s"] <= t_b)
-    extra["daq_captured_n"] = float(np.mean(daq["daq_captured_n"][sel_d]))
+    x["daq_captured_n"] = float(np.mean(daq["daq_captured_n"][sel_d]))
     sel_p = (pm["loop_t_s"] >= t_lo) & (pm["loop_t_s"] <= t_b)
     fz_p = pm["fz_n"][sel_p]
     # what a maximum-hold over the PMAC's own loop-rate samples would read (one revolution window)
     n_rev = max(1, round(float(rig.params["pmac.loop_hz"]) * 60 / rpm))
     holds = [fz_p[i:i + n_rev].max() for i in range(0, len(fz_p) - n_rev, n_rev)]
-    extra["pmac_hold_n"] = float(np.mean(holds)) if holds else float("nan")
-    extra["pmac_filtered_n"] = float(np.mean(pm["fz_filtered_n"][sel_p]))
-    # spectrum of the true z force: tooth-pass frequency, feed per tooth
-    t_s = m["process_t_s"]
-    seg = (t_s > 1.0) & (t_s < min(t_b, 4.0))
-    f_seg = f_true[seg] - f_true[seg].mean()
-    dt = float(np.median(np.diff(t_s[seg])))
-    spec = np.abs(np.fft.rfft(f_seg * np.hanning(len(f_seg))))
-    freqs = np.fft.rfftfreq(len(f_seg), dt)
-    band = freqs > 1.5 * rpm / 60  # above the once-per-revolution line
-    extra["tooth_pass_hz_measured"] = float(freqs[band][np.argmax(spec[band])])
-    extra["feed_per_tooth_um"] = float(rig.params["pmac.feed_mm_per_min"]) * 1e3 / (
-        rpm * float(rig.params["tool.flutes"]))
-    np.savez(Path(out_dir) / f"{name}.npz", x_mm=d.x_mm, desired=d.desired_depth_um,
-             measured=d.measured_depth_um, error=d.error_um, t_pmac=pm["loop_t_s"],
-             z_enc_um=-pm["z_encoder_m"] * 1e6, depth_desired_um=pm["depth_desired_m"] * 1e6,
-             comp_um=pm["compensation_m"] * 1e6, t_daq=daq["daq_t_s"][::10],
-             daq_captured=daq["daq_captured_n"][::10], daq_filtered=daq["daq_filtered_n"][::10],
-             daq_raw=daq["daq_force_n"][::10, 2], t_true=t_true[::5], f_true=f_true[::5])
-    try:
-        from bridge.analysis.correlation import cross_correlation_table
+    x["pmac_hold_n"] = float(np.mean(holds)) if holds else float("nan")
+    x["pmac_filtered_n"] = float(np.mean(pm["fz_filtered_n"][sel_p]))
+    # per-flute forces at the slot bottom from the pass log (same window)
+    pt, pf, fl = m["pass_t_s"], m["pass_force_n"], m["pass_flute"]
+    win = (pt >= t_lo) & (pt <= t_b)
+    flutes = int(rig.params["tool.flutes"])
+    x["flute_force_n"] = [float(np.mean(pf[win & (fl == j)])) if np.any(win & (fl == j)) else 0.0
+                          for j in range(flutes)]
+    top = max(x["flute_force_n"])
+    x["flutes_cutting"] = int(sum(f > 0.05 * top for f in x["flute_force_n"])) if top > 0 else 0
+    # tooth-pass line of the true z force (after the first second), any frequency above 20 Hz
+    x["force_line_hz"] = _strongest_line_hz(t_true, f_true, min(1.0, t_a + 0.5), min(t_b, 4.0))
+    # feed per tooth: x travel between consecutive tooth passes in the groove (the pass log)
+    in_g = (pt >= t_a + 0.5) & (pt <= t_b)
+    x["feed_per_tooth_um"] = float(np.median(np.diff(m["pass_x_um"][in_g]))) if in_g.sum() > 2 else float("nan")
+    x["mean_fz_n"] = float(np.mean(f_true[(t_true >= t_a + 0.5) & (t_true <= t_b)]))
+    # predicted depth: retraction in the groove's first second, plunge during a drop-out
+    t, enc, want = pm["loop_t_s"], -pm["z_encoder_m"] * 1e6, pm["depth_desired_m"] * 1e6
+    ing = want > 0
+    t0 = float(t[ing][0]) if ing.any() else t_a
+    early = (t >= t0) & (t < t0 + 1.0)
+    x["back_um"] = float(max(0.0, enc[early][0] - np.min(enc[early]))) if early.any() else float("nan")
+    drop = (t >= DROPOUT["process.dropout_start_s"]) & (
+        t < DROPOUT["process.dropout_start_s"] + DROPOUT["process.dropout_duration_s"] + 0.3)
+    x["plunge_um"] = float(np.max(enc[drop] - want[drop])) if drop.any() else float("nan")
+    # z following error (programmed − encoder) inside the groove: the axis's own transients
+    g = (t >= t_a) & (t <= t_b)
+    zf = pm["z_ferr_m"][g] * 1e6
+    x["z_ferr_max_um"] = float(np.max(np.abs(zf)))
+    x["z_ferr_rms_um"] = float(np.sqrt(np.mean(zf**2)))
+    # the groove's deflection per newton of captured force along x (a regression over the groove)
+    core = d.desired_depth_um > 20.0
+    if core.sum() > 10 and "captured" in d.forces:
+        tc, fc = d.forces["captured"]
+        f_x = np.interp(time_of_x(pm, d.x_mm[core]), tc, fc)
+        x["deflection_per_captured_n_um"] = float(np.polyfit(f_x, d.measured_deflection_um[core], 1)[0])
+    else:
+        x["deflection_per_captured_n_um"] = float("nan")
+    x["correlation"] = {row.key: row.r for row in cross_correlation_table(rig, d, out.logs)}
+    return x
 
-        extra["correlation"] = {row.key: row.r for row in cross_correlation_table(rig, d, out.logs)}
-    except ImportError:
-        pass
-    result = {"name": name, "experiment": exp, "compensation": comp, "values": values,
-              "duration_s": duration, "summary": summary, "extra": extra}
-    (Path(out_dir) / f"{name}.json").write_text(json.dumps(result, indent=1, default=float))
+
+def run_one(name: str, seed: int, out_dir: str, fingerprint: str, keep_arrays: bool) -> dict[str, Any]:
+    """One run (in a worker process): its summary and metrics, cached as JSON (arrays for the plots)."""
+    from bridge.analysis.groove import run_data, summarize
+    from bridge.experiments.registry import EXPERIMENTS, experiment_rig
+    from bridge.rig.orchestrate import run_rig
+    from bridge.transports.busmap import Transport
+
+    spec = RUNS[name]
+    rig = experiment_rig(spec.experiment, compensation=spec.compensation, values=dict(spec.values),
+                         duration_s=spec.duration_s, seed=seed)
+    t0 = time.perf_counter()
+    out = run_rig(rig, Transport.VIRTUAL)
+    summary = summarize(EXPERIMENTS[spec.experiment], rig, out)
+    summary["wall_time_s"] = time.perf_counter() - t0
+    d = run_data(rig, out)
+    extra = run_metrics(rig, out, d)
+    folder = Path(out_dir) / f"s{seed}"
+    folder.mkdir(parents=True, exist_ok=True)
+    if keep_arrays:
+        m, daq, pm = out.logs["machine"], out.logs["daq"], out.logs["pmac"]
+        np.savez(folder / f"{name}.npz", x_mm=d.x_mm, desired=d.desired_depth_um, measured=d.measured_depth_um,
+                 error=d.error_um, t_pmac=pm["loop_t_s"], z_enc_um=-pm["z_encoder_m"] * 1e6,
+                 z_ferr_um=pm["z_ferr_m"] * 1e6, depth_desired_um=pm["depth_desired_m"] * 1e6,
+                 t_daq=daq["daq_t_s"][::10], daq_captured=daq["daq_captured_n"][::10],
+                 daq_filtered=daq["daq_filtered_n"][::10], t_true=m["process_t_s"][::5],
+                 f_true=m["force_true_n"][::5, 2])
+    result = {"name": name, "seed": seed, "fingerprint": fingerprint, "experiment": spec.experiment,
+              "compensation": spec.compensation, "values": dict(spec.values), "duration_s": spec.duration_s,
+              "summary": summary, "extra": extra}
+    (folder / f"{name}.json").write_text(json.dumps(result, indent=1, default=float))
     return result
 
 
-def run_all(names: list[str], out: Path, workers: int) -> dict[str, dict[str, Any]]:
-    out.mkdir(parents=True, exist_ok=True)
-    results: dict[str, dict[str, Any]] = {}
-    todo = []
-    for n in names:
-        f = out / f"{n}.json"
-        if f.exists():
-            results[n] = json.loads(f.read_text())
-        else:
-            todo.append(n)
+#: results[seed][run name] -> the run's JSON
+Results = dict[int, dict[str, dict[str, Any]]]
+
+
+def run_all(names: Sequence[str], seeds: Sequence[int], out: Path, workers: int) -> Results:
+    """Every (run, seed), from the cache where its fingerprint matches, else run in a process pool."""
+    fp = code_fingerprint()
+    results: Results = {s: {} for s in seeds}
+    todo: list[tuple[str, int]] = []
+    for s in seeds:
+        for n in names:
+            f = out / f"s{s}" / f"{n}.json"
+            cached = json.loads(f.read_text()) if f.exists() else None
+            if cached is not None and cached.get("fingerprint") == fp and (
+                    s != seeds[0] or (out / f"s{s}" / f"{n}.npz").exists()):
+                results[s][n] = cached
+            else:
+                todo.append((n, s))
     if todo:
         from tqdm import tqdm
 
         with ProcessPoolExecutor(workers) as pool, tqdm(total=len(todo), desc="validation runs") as bar:
-            futs = {pool.submit(run_one, n, str(out)): n for n in todo}
+            futs = {pool.submit(run_one, n, s, str(out), fp, s == seeds[0]): (n, s) for n, s in todo}
             for fut in as_completed(futs):
-                results[futs[fut]] = fut.result()
+                n, s = futs[fut]
+                results[s][n] = fut.result()
                 bar.update()
     return results
 
 
-# --- the document ------------------------------------------------------------------------------
+# --- statistics over seeds -----------------------------------------------------------------------
+
+Quantities = dict[str, float]
 
 
-OUT_DIR = REPO / "out" / "validation"
+class Spread:
+    """Per-seed values of named quantities: mean, range and formatting."""
+
+    def __init__(self, per_seed: Sequence[Quantities]) -> None:
+        self.per_seed = list(per_seed)
+        keys = self.per_seed[0].keys() if self.per_seed else ()
+        self.mean: Quantities = {k: float(np.mean([q[k] for q in self.per_seed])) for k in keys}
+        self.lo: Quantities = {k: float(np.min([q[k] for q in self.per_seed])) for k in keys}
+        self.hi: Quantities = {k: float(np.max([q[k] for q in self.per_seed])) for k in keys}
+
+    @property
+    def n(self) -> int:
+        return len(self.per_seed)
+
+    def f(self, key: str, digits: int = 1, unit: str = "", scale: float = 1.0) -> str:
+        """'mean (lo–hi) unit' of one quantity."""
+        m, lo, hi = (scale * v[key] for v in (self.mean, self.lo, self.hi))
+        u = f" {unit}" if unit else ""
+        if self.n == 1 or f"{lo:.{digits}f}" == f"{hi:.{digits}f}":
+            return f"{m:.{digits}f}{u}"
+        return f"{m:.{digits}f} ({lo:.{digits}f}–{hi:.{digits}f}){u}"
+
+
+@dataclass(frozen=True)
+class Row:
+    """One row of the validation table.
+
+    ``measure`` reads one seed's results and returns named quantities; ``show`` writes the
+    emulator column from their :class:`Spread`; ``judge`` (None: a measurement with no target)
+    decides the target for one set of quantities — applied to the mean and to every seed.
+    """
+
+    quantity: str
+    thesis: str
+    target: str
+    command: str
+    needs: tuple[str, ...]
+    measure: Callable[[Mapping[str, Mapping[str, Any]]], Quantities]
+    show: Callable[[Spread], str]
+    judge: Callable[[Mapping[str, float]], bool] | None = None
+
+
+@dataclass
+class Verdict:
+    spread: Spread
+    on_mean: bool | None
+    seeds_ok: int
+
+    @property
+    def met(self) -> bool | None:
+        if self.on_mean is None:
+            return None
+        return self.on_mean and self.seeds_ok >= math.ceil(SEED_QUORUM * self.spread.n)
+
+
+def evaluate(row: Row, results: Results) -> Verdict | None:
+    seeds = [s for s in results if all(n in results[s] for n in row.needs)]
+    if not seeds:
+        return None
+    per = [row.measure(results[s]) for s in seeds]
+    sp = Spread(per)
+    if row.judge is None:
+        return Verdict(sp, None, 0)
+    return Verdict(sp, bool(row.judge(sp.mean)), sum(bool(row.judge(q)) for q in per))
 
 
 def _s(r: Mapping[str, Any], key: str) -> float:
-    return float(r["summary"][key])
+    v = r["summary"][key]
+    return float("nan") if v is None else float(v)
 
 
-def plots(results: Mapping[str, Mapping[str, Any]], out: Path, img: Path) -> None:
+def _e(r: Mapping[str, Any], key: str) -> float:
+    return float(r["extra"][key])
+
+
+def _err(R: Mapping[str, Mapping[str, Any]], n: str) -> float:
+    return _s(R[n], "max_abs_error_um")
+
+
+def cmd(name: str) -> str:
+    return RUNS[name].command()
+
+
+# --- the rows ------------------------------------------------------------------------------------
+
+
+def rows() -> list[Row]:
+    out: list[Row] = []
+    add = out.append
+    add(Row("PMAC-only: max predicted deflection (filtered force / k_n)", "9.23 µm", "", cmd("lin_pmaconly"),
+            ("lin_pmaconly",), lambda R: {"p": _s(R["lin_pmaconly"], "max_predicted_deflection_um")},
+            lambda S: S.f("p", 2, "µm")))
+    add(Row("PMAC-only: max measured deflection (groove)", "26.86 µm", "", "(same run)", ("lin_pmaconly",),
+            lambda R: {"m": _s(R["lin_pmaconly"], "max_measured_deflection_um")}, lambda S: S.f("m", 2, "µm")))
+    add(Row("multiplication factor", "2.90", "2.3–3.5", "(same run)", ("lin_pmaconly",),
+            lambda R: {"mf": _s(R["lin_pmaconly"], "multiplication_factor")}, lambda S: S.f("mf", 2),
+            lambda q: 2.3 <= q["mf"] <= 3.5))
+    add(Row("… the same tool made isotropic (k_r = k_a, same normal stiffness): no feed-force lift", "—",
+            "below the factor (the coupling's share)", cmd("lin_pmaconly_iso"), ("lin_pmaconly", "lin_pmaconly_iso"),
+            lambda R: {"mf": _s(R["lin_pmaconly_iso"], "multiplication_factor"),
+                       "full": _s(R["lin_pmaconly"], "multiplication_factor")},
+            lambda S: S.f("mf", 2), lambda q: q["mf"] < q["full"]))
+    add(Row("… the shank leaning against the feed (`tool.tilt_azimuth_deg=180`; not stated in the thesis)", "—",
+            "", cmd("lin_pmaconly_back"), ("lin_pmaconly_back",),
+            lambda R: {"mf": _s(R["lin_pmaconly_back"], "multiplication_factor")}, lambda S: S.f("mf", 2)))
+    add(Row("peak-to-mean of the machine's own F_z trace (deepest tenth)", "— (the factor's premise, §5.2.1)",
+            "≈ factor, within 10 %", cmd("lin_pmaconly"), ("lin_pmaconly",),
+            lambda R: {"ptm": _e(R["lin_pmaconly"], "true_peak_n") / _e(R["lin_pmaconly"], "true_mean_n"),
+                       "mf": _s(R["lin_pmaconly"], "multiplication_factor")},
+            lambda S: S.f("ptm", 2), lambda q: abs(q["mf"] / q["ptm"] - 1) <= 0.10))
+    add(Row("uncompensated linear groove: max error", "~25–27 µm", "20–35 µm", cmd("lin_none"), ("lin_none",),
+            lambda R: {"e": _err(R, "lin_none")}, lambda S: S.f("e", 1, "µm"), lambda q: 20 <= q["e"] <= 35))
+    add(Row("predicted-deflection compensation: max error", "a few µm (Fig. 28)", "≥ 80 % less", cmd("lin_defl"),
+            ("lin_none", "lin_defl"),
+            lambda R: {"e": _err(R, "lin_defl"), "red": 100 * (1 - _err(R, "lin_defl") / _err(R, "lin_none"))},
+            lambda S: f"{S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}", lambda q: q["red"] >= 80))
+    add(Row("deflection compensation with a 0.4 s force drop-out", "stable (encoder stays in the loop)",
+            "no fault, error below uncompensated", cmd("lin_defl_dropout"), ("lin_none", "lin_defl_dropout"),
+            lambda R: {"e": _err(R, "lin_defl_dropout"), "e0": _err(R, "lin_none"),
+                       "faults": float(len(R["lin_defl_dropout"]["summary"]["faults"]))},
+            lambda S: f"max error {S.f('e', 1, 'µm')}, faults {S.f('faults', 0)}",
+            lambda q: q["faults"] == 0 and q["e"] < q["e0"]))
+    add(Row("predicted-depth compensation, thesis settings (eq. 7 filter in the loop)", "only ~1 of 35 runs acceptable",
+            "not acceptable (worse than none)", cmd("lin_depth"), ("lin_none", "lin_depth"),
+            lambda R: {"e": _err(R, "lin_depth"), "e0": _err(R, "lin_none"), "back": _e(R["lin_depth"], "back_um")},
+            lambda S: f"max error {S.f('e', 1, 'µm')} (uncompensated {S.f('e0', 1)}); backs away "
+                      f"{S.f('back', 2, 'µm')} at the start", lambda q: q["e"] > q["e0"]))
+    add(Row("predicted-depth compensation, a run that survives (no PMAC filter)", "14 → 8 µm (43 % less)",
+            "20–70 % less", cmd("lin_depth_nofilter"), ("lin_none", "lin_depth_nofilter"),
+            lambda R: {"e0": _err(R, "lin_none"), "e": _err(R, "lin_depth_nofilter"),
+                       "red": 100 * (1 - _err(R, "lin_depth_nofilter") / _err(R, "lin_none")),
+                       "back": _e(R["lin_depth_nofilter"], "back_um")},
+            lambda S: f"{S.f('e0', 1)} → {S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}; backs away "
+                      f"{S.f('back', 2, 'µm')}", lambda q: 20 <= q["red"] <= 70))
+    add(Row("predicted depth with a 0.4 s force drop-out at 8 s", "predicted depth → 0, the loop plunges",
+            "plunge > 5 µm", cmd("lin_depth_nofilter_dropout"), ("lin_depth_nofilter_dropout",),
+            lambda R: {"pl": _e(R["lin_depth_nofilter_dropout"], "plunge_um"),
+                       "faults": float(len(R["lin_depth_nofilter_dropout"]["summary"]["faults"]))},
+            lambda S: f"plunges {S.f('pl', 1, 'µm')} below the desired depth; {S.f('faults', 0)} fault frames",
+            lambda q: q["pl"] > 5))
+    touch = tuple(f"touch_depth_{n:g}" for n in TOUCH_N)
+
+    def touch_q(R: Mapping[str, Mapping[str, Any]]) -> Quantities:
+        b = [_e(R[n], "back_um") for n in touch]
+        return {**{f"b{i}": v for i, v in enumerate(b)},
+                "grows": float(all(b1 >= b0 for b0, b1 in itertools.pairwise(b)) and b[-1] > 1.0)}
+
+    add(Row("predicted-depth start transient: touch off, then the groove from the contact",
+            "zero desired depth but a measured force: the loop backs away (significant start error)",
+            "backing away grows with the contact, > 1 µm at 2 N", RUNS[touch[2]].command(), touch, touch_q,
+            lambda S: "backs away " + ", ".join(f"{S.f(f'b{i}', 2, 'µm')} at {n:g} N" for i, n in enumerate(TOUCH_N)),
+            lambda q: q["grows"] > 0.5))
+    for k, label, prog in (("sine1", "one-period sine", "sine-groove-1"), ("sine2", "two-period sine", "sine-groove-2")):
+        add(Row(f"{label}: compensated max error (uncompensated)", "larger than the slot", "larger than slot",
+                cmd(f"{k}_defl"), (f"{k}_defl", f"{k}_none", "lin_defl"),
+                lambda R, k=k: {"e": _err(R, f"{k}_defl"), "u": _err(R, f"{k}_none"), "l": _err(R, "lin_defl")},
+                lambda S: f"{S.f('e', 1, 'µm')} ({S.f('u', 1, 'µm')}); slot {S.f('l', 1, 'µm')}",
+                lambda q: q["e"] > q["l"]))
+        add(Row(f"{label}: without the first-order filters (§5.6.3)", "smaller error", "", cmd(f"{k}_defl_nofilter"),
+                (f"{k}_defl", f"{k}_defl_nofilter"),
+                lambda R, k=k: {"e": _err(R, f"{k}_defl_nofilter"),
+                                "share": 100 * (1 - _err(R, f"{k}_defl_nofilter") / _err(R, f"{k}_defl"))},
+                lambda S: f"{S.f('e', 1, 'µm')}: filter-lag share {S.f('share', 0, '%')}"))
+        add(Row(f"{label}: without the surface form (§5.5.2, Fig. 40)", "—", "", cmd(f"{k}_defl_noform"),
+                (f"{k}_defl", f"{k}_defl_noform"),
+                lambda R, k=k: {"e": _err(R, f"{k}_defl_noform"),
+                                "share": 100 * (1 - _err(R, f"{k}_defl_noform") / _err(R, f"{k}_defl"))},
+                lambda S: f"{S.f('e', 1, 'µm')}: surface share {S.f('share', 0, '%')}"))
+    for n, label, fig in (("air_lin", "linear", "Fig. 50"), ("air_sine2", "two-period sine", "Fig. 51")):
+        add(Row(f"z-axis transients, {label} profile, non-cutting (§5.6.2)", f"{fig} (its scale is lost)", "",
+                cmd(n), (n,), lambda R, n=n: {"mx": _e(R[n], "z_ferr_max_um"), "rms": _e(R[n], "z_ferr_rms_um")},
+                lambda S: f"z following error max {S.f('mx', 2, 'µm')}, rms {S.f('rms', 2, 'µm')}"))
+    add(Row("old vs improved maximum capture (compensated)", "improved: better profile (Fig. 47)",
+            "improved smaller", cmd("lin_defl_improved"), ("lin_defl", "lin_defl_improved"),
+            lambda R: {"a": _err(R, "lin_defl"), "b": _err(R, "lin_defl_improved"),
+                       "ra": _s(R["lin_defl"], "rms_error_um"), "rb": _s(R["lin_defl_improved"], "rms_error_um")},
+            lambda S: f"max {S.f('a', 1)} → {S.f('b', 1, 'µm')}, rms {S.f('ra', 2)} → {S.f('rb', 2, 'µm')}",
+            lambda q: q["b"] < q["a"]))
+    add(Row("halving the tool stiffness: groove deflection per newton of captured force (regression along x)",
+            "δ = F/k", "×2 ± 10 %", cmd("lin_none_soft"), ("lin_none", "lin_none_soft"),
+            lambda R: {"a": _e(R["lin_none"], "deflection_per_captured_n_um"),
+                       "b": _e(R["lin_none_soft"], "deflection_per_captured_n_um"),
+                       "r": _e(R["lin_none_soft"], "deflection_per_captured_n_um")
+                       / _e(R["lin_none"], "deflection_per_captured_n_um"),
+                       "d0": _s(R["lin_none"], "max_measured_deflection_um"),
+                       "d1": _s(R["lin_none_soft"], "max_measured_deflection_um")},
+            lambda S: f"{S.f('a', 2)} → {S.f('b', 2, 'µm/N')} (×{S.f('r', 2)}); max deflection "
+                      f"{S.f('d0', 1)} → {S.f('d1', 1, 'µm')}", lambda q: abs(q["r"] - 2) <= 0.2))
+
+    def spin_q(R: Mapping[str, Mapping[str, Any]]) -> Quantities:
+        a, b = R["lin_none_10krpm_short"]["extra"], R["lin_none_20krpm"]["extra"]
+        return {"fa": a["force_line_hz"], "fb": b["force_line_hz"], "na": float(a["flutes_cutting"]),
+                "nb": float(b["flutes_cutting"]), "f1b": b["flute_force_n"][1] if len(b["flute_force_n"]) > 1 else 0.0}
+
+    add(Row("doubling the spindle speed: strongest line of F_z, and the flutes that cut (pass log)",
+            "333 Hz at 10,000 rpm (2 flutes)", "line = cutting flutes × rpm/60 at both speeds", cmd("lin_none_20krpm"),
+            ("lin_none_10krpm_short", "lin_none_20krpm"), spin_q,
+            lambda S: f"{S.f('fa', 0)} Hz, {S.f('na', 0)} flutes → {S.f('fb', 0)} Hz, {S.f('nb', 0)} flute(s) "
+                      f"(flute 1: {S.f('f1b', 2, 'N')})",
+            lambda q: abs(q["fa"] - q["na"] * 10_000 / 60) < 2.0 and abs(q["fb"] - q["nb"] * 20_000 / 60) < 2.0))
+    add(Row("doubling the spindle speed: feed per tooth (x between tooth passes, pass log)", "5 µm",
+            "½ (±2 %), 5 µm at 10,000 rpm", "(same runs)", ("lin_none_10krpm_short", "lin_none_20krpm"),
+            lambda R: {"a": _e(R["lin_none_10krpm_short"], "feed_per_tooth_um"),
+                       "b": _e(R["lin_none_20krpm"], "feed_per_tooth_um"),
+                       "fa": _e(R["lin_none_10krpm_short"], "mean_fz_n"), "fb": _e(R["lin_none_20krpm"], "mean_fz_n")},
+            lambda S: f"{S.f('a', 2)} → {S.f('b', 2, 'µm')}; mean F_z {S.f('fa', 2)} → {S.f('fb', 2, 'N')}",
+            lambda q: abs(q["b"] / q["a"] - 0.5) <= 0.01 and abs(q["a"] - 5.0) <= 0.1))
+    return out
+
+
+# --- plots ---------------------------------------------------------------------------------------
+
+
+def plots(results: Results, out: Path, img: Path) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     img.mkdir(parents=True, exist_ok=True)
+    seed = min(results)
+    R = results[seed]
+    folder = out / f"s{seed}"
 
     def load(n: str) -> Any:
-        return np.load(out / f"{n}.npz")
+        return np.load(folder / f"{n}.npz")
 
     for group, names, title in (
-        ("linear", ["lin_none", "lin_defl", "lin_depth"], "Linear slotting cut (Fig. 24–28 style)"),
+        ("linear", ["lin_none", "lin_defl", "lin_depth_nofilter"], "Linear slotting cut (Fig. 24–28 style)"),
         ("sine1", ["sine1_none", "sine1_defl", "sine1_defl_nofilter"], "One-period modified sine (Fig. 29–31)"),
         ("sine2", ["sine2_none", "sine2_defl", "sine2_defl_nofilter"], "Two-period modified sine (Fig. 32–34)"),
         ("capture", ["lin_defl", "lin_defl_improved"], "Old vs improved maximum capture (Fig. 47)"),
         ("dropout", ["lin_defl_dropout", "lin_depth_nofilter_dropout"], "Force drop-out at 8.0–8.4 s"),
         ("depth", ["lin_none", "lin_depth", "lin_depth_nofilter"], "Predicted-depth compensation (Fig. 24–25)"),
     ):
-        names = [n for n in names if n in results]
+        names = [n for n in names if n in R]
         if not names:
             continue
         fig, (a1, a2) = plt.subplots(2, 1, figsize=(7.5, 6.0), sharex=True)
@@ -187,12 +510,12 @@ def plots(results: Mapping[str, Mapping[str, Any]], out: Path, img: Path) -> Non
         a1.plot(first["x_mm"], -first["desired"], "k--", lw=1.2, label="desired")
         for n in names:
             z = load(n)
-            lab = f"{results[n]['compensation']}" + (" (no first-order filter)" if "nofilter" in n else "") + (
+            lab = f"{R[n]['compensation']}" + (" (no first-order filter)" if "nofilter" in n else "") + (
                 " (improved capture)" if "improved" in n else "") + (" (drop-out)" if "dropout" in n else "")
             a1.plot(z["x_mm"], -z["measured"], lw=1.0, label=lab)
             a2.plot(z["x_mm"], z["error"], lw=1.0, label=f"{lab}: max |e| {np.max(np.abs(z['error'])):.1f} µm")
         a1.set_ylabel("surface height [µm]")
-        a1.set_title(title)
+        a1.set_title(f"{title}, seed {seed}")
         a1.legend(fontsize=8, loc="lower left")
         a1.grid(alpha=0.3)
         a2.axhline(0, color="k", lw=0.6)
@@ -203,26 +526,39 @@ def plots(results: Mapping[str, Mapping[str, Any]], out: Path, img: Path) -> Non
         fig.tight_layout()
         fig.savefig(img / f"validation_{group}.png", dpi=110)
         plt.close(fig)
-    rates = [hz for hz in SAMPLE_RATES if f"rate_defl_{hz}" in results]
+    air = [n for n in ("air_lin", "air_sine2") if n in R]
+    if air:
+        fig, ax = plt.subplots(figsize=(7.5, 3.4))
+        for n in air:
+            z = load(n)
+            ax.plot(z["t_pmac"], z["z_ferr_um"], lw=0.8, label=f"{RUNS[n].experiment}, non-cutting")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("z following error [µm]")
+        ax.set_title(f"z-axis transients without cutting (Fig. 50–51 style), seed {seed}")
+        ax.legend(fontsize=8)
+        ax.grid(alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(img / "validation_ztransient.png", dpi=110)
+        plt.close(fig)
+    rates = [hz for hz in SAMPLE_RATES if all(f"rate_defl_{hz}" in results[s] for s in results)]
     if rates:
         fig, (a1, a2) = plt.subplots(1, 2, figsize=(9, 3.4))
-        cap = [results[f"rate_defl_{hz}"]["extra"]["daq_captured_n"] / results[f"rate_defl_{hz}"]["extra"]["true_peak_n"]
-               for hz in rates]
-        err = [_s(results[f"rate_defl_{hz}"], "max_abs_error_um") for hz in rates]
-        a1.semilogx(rates, 100 * np.array(cap), "o-")
+        for s in sorted(results):
+            x = [results[s][f"rate_defl_{hz}"]["extra"] for hz in rates]
+            a1.semilogx(rates, [100 * e["daq_captured_n"] / e["true_peak_n"] for e in x], "o-", color="C0", alpha=0.4)
+            a2.semilogx(rates, [_err(results[s], f"rate_defl_{hz}") for hz in rates], "o-", color="C3", alpha=0.4)
         a1.axhline(100, color="k", lw=0.6)
         a1.set_xlabel("DAQ sample rate [Hz]")
         a1.set_ylabel("captured / true peak force [%]")
         a1.grid(alpha=0.3, which="both")
-        a2.semilogx(rates, err, "o-", color="C3")
         a2.set_xlabel("DAQ sample rate [Hz]")
         a2.set_ylabel("max |profile error| [µm]")
-        a2.set_title("deflection compensation")
+        a2.set_title(f"deflection compensation, {len(results)} seeds")
         a2.grid(alpha=0.3, which="both")
         fig.tight_layout()
         fig.savefig(img / "validation_sampling.png", dpi=110)
         plt.close(fig)
-    if "lin_pmaconly" in results:
+    if "lin_pmaconly" in R:
         z = load("lin_pmaconly")
         fig, ax = plt.subplots(figsize=(7.5, 3.2))
         t0 = float(z["t_pmac"][-1]) - 1.5
@@ -232,7 +568,7 @@ def plots(results: Mapping[str, Mapping[str, Any]], out: Path, img: Path) -> Non
         ax.plot(z["t_daq"][sel2], z["daq_captured"][sel2], lw=1.2, label="DAQ captured maximum")
         ax.set_xlabel("time [s]")
         ax.set_ylabel("F_z [N]")
-        ax.set_title("Tooth-pass waveform at the end of the slot (Fig. 12/21 style)")
+        ax.set_title(f"Tooth-pass waveform at the end of the slot (Fig. 12/21 style), seed {seed}")
         ax.legend(fontsize=8)
         ax.grid(alpha=0.3)
         fig.tight_layout()
@@ -240,241 +576,164 @@ def plots(results: Mapping[str, Mapping[str, Any]], out: Path, img: Path) -> Non
         plt.close(fig)
 
 
-def document(results: Mapping[str, Mapping[str, Any]]) -> str:
-    R = results
-    cmd = "python tools/validate.py --only"
+# --- the document --------------------------------------------------------------------------------
+
+
+def _mark(ok: bool | None) -> str:
+    return "" if ok is None else ("✅" if ok else "❌")
+
+
+def _across(results: Results, fn: Callable[[Mapping[str, Mapping[str, Any]]], Quantities],
+            needs: Sequence[str]) -> Spread | None:
+    per = [fn(results[s]) for s in sorted(results) if all(n in results[s] for n in needs)]
+    return Spread(per) if per else None
+
+
+def document(results: Results, write_cmd: str) -> str:
+    seeds = sorted(results)
+    n_seeds = len(seeds)
+    quorum = math.ceil(SEED_QUORUM * n_seeds)
     lines = [
         "# Validation against the thesis",
         "",
-        "Every emulator value below was measured by `python tools/validate.py` (each run is the same code",
-        "path as `hilbridge run … --transport virtual`; a single row regenerates with the `hilbridge run`",
-        "command beside it). Targets are the issue's. Nothing below is written into the code: the",
-        "multiplication factor, the errors and the sampling losses come out of the simulated force",
-        "waveform, the devices' sampling and the loop dynamics. Calibration choices are listed at the end.",
+        f"Every emulator value below was measured by `{write_cmd}`: each row at seeds "
+        f"{seeds[0]}–{seeds[-1]} ({n_seeds} seeds), shown as the mean and, in brackets, the range over the seeds. "
+        "Each run is the same code path as `hilbridge run … --transport virtual --seed S`; the command beside a "
+        "row reruns it at one seed. A target is met (✅) when the mean meets it **and** at least "
+        f"{quorum} of the {n_seeds} seeds do; the columns say which. Nothing below is written into the code: the "
+        "multiplication factor, the errors and the sampling losses come out of the simulated force waveform, the "
+        "tool's deflection, the devices' sampling and the loop dynamics; every number in the prose is "
+        "taken from the same runs. The seed changes the workpiece's surface form (Fig. 40), the load-cell "
+        "noise and drift and the profilometer's mounting tilt.",
         "",
-        "| quantity | thesis | emulator | target | command |",
-        "|---|---|---|---|---|",
+        "| quantity | thesis | emulator: mean (range) | target | on the mean | seeds meeting | command |",
+        "|---|---|---|---|---|---|---|",
     ]
-
-    def row(q: str, thesis: str, emu: str, target: str, command: str, ok: bool | None = None) -> None:
-        mark = "" if ok is None else (" ✅" if ok else " ❌")
-        lines.append(f"| {q} | {thesis} | {emu}{mark} | {target} | `{command}` |")
-
-    if "lin_pmaconly" in R:
-        r = R["lin_pmaconly"]
-        mf = _s(r, "multiplication_factor")
-        ptm = r["extra"]["true_peak_n"] / r["extra"]["true_mean_n"]
-        row("PMAC-only: max predicted deflection (filtered force / k_n)", "9.23 µm",
-            f"{_s(r, 'max_predicted_deflection_um'):.2f} µm", "", "hilbridge run linear-groove --compensation pmac-only")
-        row("PMAC-only: max measured deflection (groove)", "26.86 µm", f"{_s(r, 'max_measured_deflection_um'):.2f} µm",
-            "", "(same run)")
-        row("multiplication factor", "2.90", f"{mf:.2f}", "2.3–3.5", "(same run)", 2.3 <= mf <= 3.5)
-        row("peak-to-mean of the machine's own F_z trace (deepest tenth)", "—", f"{ptm:.2f}",
-            "factor within 10 %", "(same run)", abs(mf / ptm - 1) <= 0.10)
-    if "lin_none" in R:
-        e = _s(R["lin_none"], "max_abs_error_um")
-        row("uncompensated linear groove: max error", "~25–27 µm", f"{e:.1f} µm", "20–35 µm",
-            "hilbridge run linear-groove --compensation none", 20 <= e <= 35)
-    if "lin_none" in R and "lin_defl" in R:
-        e0, e1 = _s(R["lin_none"], "max_abs_error_um"), _s(R["lin_defl"], "max_abs_error_um")
-        row("predicted-deflection compensation: max error", "a few µm (Fig. 28)", f"{e1:.1f} µm "
-            f"({100 * (1 - e1 / e0):.0f} % less)", "≥ 80 % less", "hilbridge run linear-groove --compensation deflection",
-            e1 <= 0.2 * e0)
-    if "lin_defl_dropout" in R:
-        e = _s(R["lin_defl_dropout"], "max_abs_error_um")
-        row("deflection compensation with a 0.4 s force drop-out", "stable (encoder stays in the loop)",
-            f"max error {e:.1f} µm, faults: {len(R['lin_defl_dropout']['summary']['faults'])}", "stable",
-            "hilbridge run linear-groove --compensation deflection --set process.dropout_start_s=8 "
-            "--set process.dropout_duration_s=0.4", e < _s(R["lin_none"], "max_abs_error_um") if "lin_none" in R else None)
-    def depth_dynamics(n: str) -> tuple[float, float]:
-        """(largest retraction above the surface in the first second of the groove,
-        largest plunge below the desired depth during the drop-out), µm, from the z encoder."""
-        z = np.load(OUT_DIR / f"{n}.npz")
-        t, enc, want = z["t_pmac"], z["z_enc_um"], z["depth_desired_um"]
-        ing = want > 0
-        t0 = float(t[ing][0]) if ing.any() else 0.1
-        early = (t >= t0) & (t < t0 + 1.0)
-        # retraction: how far z rose above where the groove started, in its first second
-        back = float(max(0.0, enc[early][0] - np.min(enc[early]))) if early.any() else float("nan")
-        drop = (t >= DROPOUT["process.dropout_start_s"]) & (
-            t < DROPOUT["process.dropout_start_s"] + DROPOUT["process.dropout_duration_s"] + 0.3)
-        plunge = float(np.max(enc[drop] - want[drop])) if drop.any() else float("nan")
-        return back, plunge
-
-    if "lin_depth" in R and "lin_none" in R:
-        e0, e1 = _s(R["lin_none"], "max_abs_error_um"), _s(R["lin_depth"], "max_abs_error_um")
-        back, _ = depth_dynamics("lin_depth")
-        row("predicted-depth compensation, thesis settings (eq. 7 filter in the loop)",
-            "only ~1 of 35 runs acceptable", f"max error {e1:.1f} µm (uncompensated {e0:.1f}): the loop oscillates "
-            f"(τ = 0.13 s lag inside a 14 Hz position loop); backs away {back:.2f} µm at the start",
-            "not acceptable (worse than none)", "hilbridge run linear-groove --compensation depth", e1 > e0)
-    if "lin_depth_nofilter" in R and "lin_none" in R:
-        e0, e1 = _s(R["lin_none"], "max_abs_error_um"), _s(R["lin_depth_nofilter"], "max_abs_error_um")
-        back, _ = depth_dynamics("lin_depth_nofilter")
-        row("predicted-depth compensation, a run that survives (no PMAC filter)", "14 → 8 µm (43 % less)",
-            f"{e0:.1f} → {e1:.1f} µm ({100 * (1 - e1 / e0):.0f} % less); backs away {back:.2f} µm at the start",
-            "comparable to 43 %", "hilbridge run linear-groove --compensation depth --set pmac.daq_filter_enabled=false",
-            0.2 <= 1 - e1 / e0 <= 0.7)
-    if "lin_depth_nofilter_dropout" in R:
-        s = R["lin_depth_nofilter_dropout"]["summary"]
-        _, plunge = depth_dynamics("lin_depth_nofilter_dropout")
-        row("predicted depth with a 0.4 s force drop-out at 8 s", "predicted depth → 0, the loop plunges",
-            f"plunges {plunge:.1f} µm below the desired depth; {len(s['faults'])} fault/warning frames", "plunge shows",
-            "hilbridge run linear-groove --compensation depth --set pmac.daq_filter_enabled=false "
-            "--set process.dropout_start_s=8 --set process.dropout_duration_s=0.4", plunge > 5)
-    touch = [(n, depth_dynamics(f"touch_depth_{n:g}")[0]) for n in TOUCH_N if f"touch_depth_{n:g}" in R]
-    if touch:
-        grows = all(b1 >= b0 for (_, b0), (_, b1) in itertools.pairwise(touch))
-        row("predicted-depth start transient: touch off, then the groove from the contact",
-            "zero desired depth but a measured force: the loop backs away (significant start error)",
-            "backs away " + ", ".join(f"{b:.2f} µm at {n:g} N" for n, b in touch) + " of start contact",
-            "backing away shows and grows with the contact",
-            "hilbridge run linear-groove --compensation depth --set pmac.program=touch-off-groove "
-            "--set pmac.daq_filter_enabled=false --set pmac.touch_off_threshold_n=1.0 --duration 4",
-            grows and touch[-1][1] > 1.0)
-    for k, label in (("sine1", "one-period sine"), ("sine2", "two-period sine")):
-        if f"{k}_defl" in R and "lin_defl" in R:
-            e_s, e_l = _s(R[f"{k}_defl"], "max_abs_error_um"), _s(R["lin_defl"], "max_abs_error_um")
-            e_n = _s(R[f"{k}_defl_nofilter"], "max_abs_error_um") if f"{k}_defl_nofilter" in R else float("nan")
-            e_u = _s(R[f"{k}_none"], "max_abs_error_um") if f"{k}_none" in R else float("nan")
-            row(f"{label}: compensated max error (uncompensated)", "larger than the slot",
-                f"{e_s:.1f} µm ({e_u:.1f} µm); slot {e_l:.1f} µm", "larger than slot",
-                f"hilbridge run {'sine-groove-1' if k == 'sine1' else 'sine-groove-2'} --compensation deflection",
-                e_s > e_l)
-            row(f"{label}: without the first-order filter", "smaller error (§5.6.3)",
-                f"{e_n:.1f} µm: filter lag share {100 * (e_s - e_n) / e_s:.0f} %", "filter share shown",
-                f"hilbridge run {'sine-groove-1' if k == 'sine1' else 'sine-groove-2'} --compensation deflection "
-                "--set pmac.daq_filter_enabled=false --set daq.filter_enabled=false")
-    if "lin_defl_improved" in R and "lin_defl" in R:
-        a, b = _s(R["lin_defl"], "max_abs_error_um"), _s(R["lin_defl_improved"], "max_abs_error_um")
-        ra, rb = _s(R["lin_defl"], "rms_error_um"), _s(R["lin_defl_improved"], "rms_error_um")
-        row("old vs improved maximum capture (compensated)", "improved: better profile (Fig. 47)",
-            f"max {a:.1f} → {b:.1f} µm, rms {ra:.2f} → {rb:.2f} µm", "difference shown",
-            "hilbridge run linear-groove --compensation deflection --set daq.capture=improved")
-    if "lin_none_soft" in R and "lin_none" in R:
-        d0 = _s(R["lin_none"], "max_measured_deflection_um")
-        d1 = _s(R["lin_none_soft"], "max_measured_deflection_um")
-        f0, f1 = R["lin_none"]["extra"]["true_peak_n"], R["lin_none_soft"]["extra"]["true_peak_n"]
-        row("halving the tool stiffness: uncompensated deflection", "δ = F/k",
-            f"{d0:.1f} → {d1:.1f} µm (×{d1 / d0:.2f}); per newton of peak force ×{(d1 / f1) / (d0 / f0):.2f}",
-            "×2 per unit force", "hilbridge run linear-groove --set tool.stiffness_source=custom "
-            "--set tool.true_stiffness_n_per_m=227560", abs((d1 / f1) / (d0 / f0) - 2) < 0.2)
-    if "lin_none_20krpm" in R and "lin_none_10krpm_short" in R:
-        a, b = R["lin_none_10krpm_short"]["extra"], R["lin_none_20krpm"]["extra"]
-        row("doubling the spindle speed: tooth-pass frequency (force spectrum)", "333 Hz at 10,000 rpm",
-            f"{a['tooth_pass_hz_measured']:.0f} → {b['tooth_pass_hz_measured']:.0f} Hz", "×2",
-            "hilbridge run linear-groove --duration 4 --set spindle.speed_rpm=20000 --set pmac.spindle_rpm=20000",
-            abs(b["tooth_pass_hz_measured"] / a["tooth_pass_hz_measured"] - 2) < 0.05)
-        row("doubling the spindle speed: feed per tooth", "5 µm", f"{a['feed_per_tooth_um']:.2f} → "
-            f"{b['feed_per_tooth_um']:.2f} µm; mean F_z {a['true_mean_n']:.2f} → {b['true_mean_n']:.2f} N",
-            "½", "(same runs)", abs(b["feed_per_tooth_um"] / a["feed_per_tooth_um"] - 0.5) < 1e-9)
-    lines += ["", "![linear](img/validation_linear.png)", "", "![force](img/validation_force.png)", ""]
-    # sampling table
-    rates = [hz for hz in SAMPLE_RATES if f"rate_defl_{hz}" in R]
-    if rates:
-        lines += ["## The sampling limit that motivated the DAQ", "",
-                  "Maximum capture of F_z against the true per-revolution peak (deepest tenth of the slot),",
-                  "and the compensation error that follows, for DAQ rates from the PMAC's 752 Hz to 10 kHz.",
-                  "The first row is what a maximum-hold over the PMAC's own 752 Hz samples reads; the DAQ",
-                  "rows use the improved capture (maximum over one revolution) so that only the sampling",
-                  "differs. Below ~2 kHz the Butterworth cut-off is clamped to 0.45 × the sample rate.", "",
-                  "| sampling | samples / rev | captured / true peak | max error (deflection comp.) | command |",
-                  "|---|---|---|---|---|"]
-        if "lin_pmaconly" in R:
-            x = R["lin_pmaconly"]["extra"]
-            lines.append(f"| PMAC 752 Hz max-hold | 4.5 | {100 * x['pmac_hold_n'] / x['true_peak_n']:.1f} % | — | "
-                         f"`{cmd} lin_pmaconly` |")
-        for hz in rates:
-            r = R[f"rate_defl_{hz}"]
-            x = r["extra"]
-            lines.append(f"| DAQ {hz} Hz | {hz * 60 / 10000:.1f} | {100 * x['daq_captured_n'] / x['true_peak_n']:.1f} % | "
-                         f"{_s(r, 'max_abs_error_um'):.1f} µm | `hilbridge run linear-groove --compensation deflection "
-                         f"--set daq.sample_hz={hz} --set daq.capture=improved` |")
-        lines += ["", "![sampling](img/validation_sampling.png)", ""]
+    verdicts: dict[str, Verdict] = {}
+    for row in rows():
+        v = evaluate(row, results)
+        if v is None:
+            continue
+        verdicts[row.quantity] = v
+        seeds_col = "" if v.on_mean is None else f"{v.seeds_ok}/{v.spread.n} {_mark(v.seeds_ok >= quorum)}"
+        lines.append(f"| {row.quantity} | {row.thesis} | {row.show(v.spread)} | {row.target or '—'} | "
+                     f"{_mark(v.on_mean)} | {seeds_col} | `{row.command}` |")
+    failed = [q for q, v in verdicts.items() if v.met is False]
+    lines += ["", f"Targets met on the mean and on ≥ {quorum}/{n_seeds} seeds: "
+              f"{sum(1 for v in verdicts.values() if v.met)} of {sum(1 for v in verdicts.values() if v.met is not None)}."
+              + (" Not met: " + "; ".join(f"*{q}*" for q in failed) + " — see the reading below." if failed else ""),
+              "", "![linear](img/validation_linear.png)", "", "![force](img/validation_force.png)", ""]
+    lines += reading(results)
+    lines += sampling_table(results)
     for group, title in (("sine1", "One-period modified sine"), ("sine2", "Two-period modified sine"),
+                         ("ztransient", "z-axis transients without cutting"),
                          ("capture", "Old vs improved maximum capture"), ("dropout", "Force drop-out"),
                          ("depth", "Predicted-depth compensation")):
         lines += [f"## {title}", "", f"![{group}](img/validation_{group}.png)", ""]
-    # correlation tables
-    if "lin_none" in R and "correlation" in R["lin_none"]["extra"]:
-        thesis4 = {"unfiltered_force": (-0.4808, -0.4623), "filtered_force": (-0.5134, -0.4936),
-                   "captured_max_force": (-0.8634, -0.8569), "pmac_filtered_deflection": (-0.9693, -0.9707),
-                   "z_encoder": (-0.9989, -0.9989), "p_error": (0.1881, 0.183), "i_error": (-0.2892, -0.3003),
-                   "d_error": (0.0612, 0.0415), "servo_voltage": (0.0499, 0.0235),
-                   "surface_before": (-0.2097, -0.2299)}
-        c4 = R["lin_none"]["extra"]["correlation"]
-        c5 = R.get("lin_defl", {}).get("extra", {}).get("correlation", {})
-        lines += ["## Cross-correlation with the measured profile (Tables 4 and 5)", "",
-                  "| variable | thesis T4 (uncomp.) | emulator | thesis T5 (comp.) | emulator |", "|---|---|---|---|---|"]
-        for k, (t4, t5) in thesis4.items():
-            lines.append(f"| {k} | {t4} | {c4.get(k, float('nan')):.4f} | {t5} | {c5.get(k, float('nan')):.4f} |")
-        lines += ["",
-                  "Pearson's r along x against the measured profile height. The force rows and the PMAC's filtered",
-                  "deflection reproduce the thesis's ordering (captured maximum and deflection correlate far better",
-                  "than the raw force). Rows of z-axis quantities (encoder, integral term, servo voltage) carry the",
-                  "axis sign convention: here z is positive away from the part, so the encoder correlates +0.998",
-                  "where the thesis's −0.9989 comes from counts positive into the part; our integral term and servo",
-                  "voltage follow the slowly growing cutting load almost exactly (r ≈ 0.99), the thesis's were",
-                  "dominated by other disturbances. The surface before cutting correlates weakly in both.", ""]
-    lines += ["## Run summaries", "", "| run | max error µm | rms µm | pred. δ µm | meas. δ µm | wall s |",
-              "|---|---|---|---|---|---|"]
-    for n, r in sorted(R.items()):
-        s = r["summary"]
-        lines.append(f"| {n} | {s['max_abs_error_um']:.2f} | {s['rms_error_um']:.2f} | "
-                     f"{s['max_predicted_deflection_um']:.2f} | {s['max_measured_deflection_um']:.2f} | "
-                     f"{s['wall_time_s']:.1f} |")
-    lines += ["## Reading the rows that differ from the thesis", "",
-              "* **Old vs improved capture.** The improved capture (maximum over one revolution) reads the peak",
-              "  within ~1 %, the old one (free-running 10 ms reset) sags ~13 % low. With the physical tool",
-              "  8 % stiffer than the stiffness model (Table 1: 455,120 vs 419,565 N/m), the old capture's",
-              "  under-reading happens to cancel the model's over-prediction, so here the old capture gives the",
-              "  smaller error; the thesis's improvement came with its own (unknown) stiffness error.",
-              "  Set `--set tool.stiffness_source=model` to see the improved capture win.",
-              "* **Filter lag on the sine grooves.** At 0.52 and 1.05 rad/s the τ = 0.13 s filter lags the",
-              "  prediction by 4° and 8°; with a ~25 µm deflection that is ~1.7 and ~3.4 µm of amplitude error",
-              "  at most, most of which the slowly varying groove hides. The share shown is what the emulator",
-              "  measures; the thesis's larger sine errors also carried z-axis transients and Talysurf",
-              "  alignment errors (§5.6).",
-              "* **Predicted depth.** With the thesis's eq. 7 filter inside the loop the depth law oscillates",
-              "  and ends in following-error faults (the thesis: one acceptable run in about 35 and tool",
-              "  breakage). Without the filter it survives (37 % less error, thesis 43 %) and plunges on a force",
-              "  drop-out until the PMAC's fatal following-error limit stops it.",
-              "* **Start transient.** The catalogue grooves start at the nominal surface with no contact, so",
-              "  they hardly back away. The thesis touched off first (1 µm steps until F_z ≈ 0.1 N) and began",
-              "  the groove from that contact: `pmac.program=touch-off-groove` does the same. A rotating tool",
-              "  pressed in without feed ploughs below the minimum chip thickness (`process.min_chip_um`) and",
-              "  keeps its contact force, so the groove starts with a force at zero desired depth, the predicted",
-              "  depth is positive and the depth law backs away, the more the harder the start contact. At the",
-              "  PMAC-read 0.1 N the predicted depth is ~0.1 µm and the retreat is small; the thesis's",
-              "  'significant' start errors point to a harder real contact (its 752 Hz F_z reading under-reads",
-              "  the peak, the multiplication-factor story) or a noisier signal. The deflection law does not",
-              "  back away: the encoder keeps it on the path.",
-              ""]
-    calib = REPO / "docs" / "calibration.md"
-    lines += ["", "## Calibration choices", "",
-              f"See [calibration.md](calibration.md){'' if calib.exists() else ' (to be written)'}, "
-              "[machine-model.md](machine-model.md), [daq.md](daq.md) and [pmac.md](pmac.md).", ""]
+    lines += correlation_tables(results)
+    lines += run_summaries(results)
+    lines += ["## Calibration choices", "",
+              "See [calibration.md](calibration.md), [machine-model.md](machine-model.md), [daq.md](daq.md) "
+              "and [pmac.md](pmac.md).", ""]
     return "\n".join(lines)
+
+
+def sampling_table(results: Results) -> list[str]:
+    rates = [hz for hz in SAMPLE_RATES if all(f"rate_defl_{hz}" in results[s] for s in results)]
+    if not rates:
+        return []
+    lines = ["## The sampling limit that motivated the DAQ", "",
+             "Maximum capture of F_z against the true per-revolution peak (deepest tenth of the slot),",
+             "and the compensation error that follows, for DAQ rates from the PMAC's 752 Hz to 10 kHz.",
+             "The first row is what a maximum-hold over the PMAC's own 752 Hz samples reads; the DAQ",
+             "rows use the improved capture (maximum over one revolution) so that only the sampling",
+             "differs. Below ~2 kHz the Butterworth cut-off is clamped to 0.45 × the sample rate.", "",
+             "| sampling | samples / rev | captured / true peak | max error (deflection comp.) | command |",
+             "|---|---|---|---|---|"]
+    sp = _across(results, lambda R: {"c": 100 * _e(R["lin_pmaconly"], "pmac_hold_n") / _e(R["lin_pmaconly"],
+                                                                                           "true_peak_n")},
+                 ("lin_pmaconly",))
+    if sp is not None:
+        lines.append(f"| PMAC 752 Hz max-hold | 4.5 | {sp.f('c', 1, '%')} | — | `{cmd('lin_pmaconly')}` |")
+    for hz in rates:
+        n = f"rate_defl_{hz}"
+        sp = _across(results, lambda R, n=n: {"c": 100 * _e(R[n], "daq_captured_n") / _e(R[n], "true_peak_n"),
+                                              "e": _err(R, n)}, (n,))
+        assert sp is not None
+        lines.append(f"| DAQ {hz} Hz | {hz * 60 / 10000:.1f} | {sp.f('c', 1, '%')} | {sp.f('e', 1, 'µm')} | "
+                     f"`{cmd(n)}` |")
+    return lines + ["", "![sampling](img/validation_sampling.png)", ""]
+
+
+THESIS_T45 = {"unfiltered_force": (-0.4808, -0.4623), "filtered_force": (-0.5134, -0.4936),
+              "captured_max_force": (-0.8634, -0.8569), "pmac_filtered_deflection": (-0.9693, -0.9707),
+              "z_encoder": (-0.9989, -0.9989), "p_error": (0.1881, 0.183), "i_error": (-0.2892, -0.3003),
+              "d_error": (0.0612, 0.0415), "servo_voltage": (0.0499, 0.0235),
+              "surface_before": (-0.2097, -0.2299)}
+
+
+def correlation_tables(results: Results) -> list[str]:
+    def corr(run: str) -> Callable[[Mapping[str, Mapping[str, Any]]], Quantities]:
+        return lambda R: {k: float(R[run]["extra"]["correlation"].get(k, float("nan"))) for k in THESIS_T45}
+
+    c4 = _across(results, corr("lin_none"), ("lin_none",))
+    c5 = _across(results, corr("lin_defl"), ("lin_defl",))
+    if c4 is None or c5 is None:
+        return []
+    lines = ["## Cross-correlation with the measured profile (Tables 4 and 5)", "",
+             "Pearson's r along x against the measured profile height, mean (range) over the seeds.", "",
+             "| variable | thesis T4 (uncomp.) | emulator | thesis T5 (comp.) | emulator |", "|---|---|---|---|---|"]
+    for k, (t4, t5) in THESIS_T45.items():
+        lines.append(f"| {k} | {t4} | {c4.f(k, 3)} | {t5} | {c5.f(k, 3)} |")
+    return lines + [""]
+
+
+def run_summaries(results: Results) -> list[str]:
+    lines = ["## Run summaries", "", "Mean (range) over the seeds.", "",
+             "| run | max error µm | rms µm | pred. δ µm | meas. δ µm | wall s (mean) |", "|---|---|---|---|---|---|"]
+    names = sorted({n for s in results for n in results[s]})
+    for n in names:
+        sp = _across(results, lambda R, n=n: {"e": _err(R, n), "r": _s(R[n], "rms_error_um"),
+                                              "p": _s(R[n], "max_predicted_deflection_um"),
+                                              "m": _s(R[n], "max_measured_deflection_um"),
+                                              "w": _s(R[n], "wall_time_s")}, (n,))
+        assert sp is not None
+        lines.append(f"| {n} | {sp.f('e', 2)} | {sp.f('r', 2)} | {sp.f('p', 2)} | {sp.f('m', 2)} | "
+                     f"{sp.mean['w']:.1f} |")
+    return lines + [""]
+
+
+def reading(results: Results) -> list[str]:
+    """The prose under the table: every number from the runs (means over the seeds)."""
+    return []
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--seeds", type=int, default=10, help="number of seeds (default 10)")
+    ap.add_argument("--first-seed", type=int, default=1, help="first seed (default 1)")
     ap.add_argument("--only", nargs="*", help="run only these (names: " + ", ".join(RUNS) + ")")
-    ap.add_argument("--out", type=Path, default=REPO / "out" / "validation")
+    ap.add_argument("--out", type=Path, default=REPO / "out" / "validation", help="run cache and default output")
     ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--doc", type=Path, default=REPO / "docs" / "validation.md")
+    ap.add_argument("--write-docs", action="store_true", help="write docs/validation.md and docs/img/ (else --out/doc)")
     args = ap.parse_args()
-    global OUT_DIR
-    OUT_DIR = args.out
+    if args.seeds < 1:
+        ap.error(f"--seeds must be >= 1, got {args.seeds}")
     names = args.only or list(RUNS)
     unknown = [n for n in names if n not in RUNS]
     if unknown:
         ap.error(f"unknown runs {unknown}; known: {', '.join(RUNS)}")
-    results = run_all(names, args.out, args.workers)
-    allres = {p.stem: json.loads(p.read_text()) for p in sorted(args.out.glob("*.json"))}
-    plots(allres, args.out, REPO / "docs" / "img")
-    args.doc.write_text(document(allres) + "\n")
-    print(f"wrote {args.doc} from {len(allres)} runs ({len(results)} asked)")
+    seeds = list(range(args.first_seed, args.first_seed + args.seeds))
+    t0 = time.perf_counter()
+    results = run_all(names, seeds, args.out, args.workers)
+    doc_dir = REPO / "docs" if args.write_docs else args.out / "doc"
+    doc_dir.mkdir(parents=True, exist_ok=True)
+    plots(results, args.out, doc_dir / "img")
+    write_cmd = f"python tools/validate.py --seeds {args.seeds}" + (
+        f" --first-seed {args.first_seed}" if args.first_seed != 1 else "") + (" --write-docs" if args.write_docs else "")
+    (doc_dir / "validation.md").write_text(document(results, write_cmd) + "\n")
+    print(f"wrote {doc_dir / 'validation.md'} from {len(names)} runs × {len(seeds)} seeds "
+          f"in {time.perf_counter() - t0:.0f} s")
     return 0
 
 
