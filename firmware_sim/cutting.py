@@ -41,6 +41,15 @@ import numpy.typing as npt
 #: Fig. 2 quadratic fit d = A·F² + B·F (d in µm, F in N).
 FIG2_A_UM_PER_N2 = 0.7783
 FIG2_B_UM_PER_N = 1.2398
+#: Table 1 (Hood 2003): the 0.8 mm × 4 mm tool's axial and radial stiffness (N/m).
+TABLE1_AXIAL_N_PER_M = 1_421_000.0
+TABLE1_RADIAL_N_PER_M = 98_930.0
+#: Table 1's normal stiffness measured at 25° (tool 1) and the Fig. 6 trend line, the mean
+#: of tools 1 and 2 (N/m).
+TABLE1_MEASURED_N_PER_M = 455_120.0
+FIG6_TREND_N_PER_M = 485_800.0
+#: The second tool of §5.4 / §5.7.1: its normal stiffness makes Fig. 6's mean (N/m).
+TOOL2_NORMAL_N_PER_M = 2.0 * FIG6_TREND_N_PER_M - TABLE1_MEASURED_N_PER_M
 
 ArrayF = npt.NDArray[np.float64]
 
@@ -55,6 +64,13 @@ def normal_stiffness_n_per_m(k_a: float, k_r: float, tilt_deg: float) -> float:
         raise ValueError(f"normal_stiffness_n_per_m: stiffnesses must be > 0 N/m, got k_a={k_a}, k_r={k_r}")
     phi = math.radians(tilt_deg)
     return 1.0 / (math.cos(phi) ** 2 / k_a + math.sin(phi) ** 2 / k_r)
+
+
+def second_tool_runout(seed: int) -> tuple[float, float]:
+    """(TIR µm, phase deg) of the second tool: §4.3's 8–10 µm at a phase the text does not
+    give, both drawn from stream 7 of ``seed`` (the same tool in every machine)."""
+    rng = np.random.default_rng([seed, 7])
+    return float(rng.uniform(8.0, 10.0)), float(rng.uniform(-180.0, 180.0))
 
 
 def compliance_matrix_m_per_n(k_a: float, k_r: float, tilt_deg: float, tilt_azimuth_deg: float) -> ArrayF:

@@ -50,12 +50,17 @@ from firmware_sim.base import (
     Params,
     Pin,
 )
-from firmware_sim.cutting import Material, ToolGeometry, WaveformTable
-from firmware_sim.large_groove_model import (
-    FIG6_TREND_N_PER_M,
+from firmware_sim.cutting import (
     TABLE1_AXIAL_N_PER_M,
     TABLE1_MEASURED_N_PER_M,
     TABLE1_RADIAL_N_PER_M,
+    TOOL2_NORMAL_N_PER_M,
+    Material,
+    ToolGeometry,
+    WaveformTable,
+    second_tool_runout,
+)
+from firmware_sim.large_groove_model import (
     ChipLinearThrust,
     CrossSection,
     Flutes,
@@ -90,9 +95,6 @@ READ_OFFSET_DEG = 1.0
 STAMP_X_UM = 30.0
 READ_X_UM = 40.0
 X_RANGE_UM = (-2000.0, 8000.0)
-#: Tool 2 (repeatability): the Fig. 6 trend line is the mean of two tools, so the second
-#: tool's normal stiffness is 2·485,800 − 455,120 N/m (docs/large-grooves.md).
-TOOL2_NORMAL_N_PER_M = 2.0 * FIG6_TREND_N_PER_M - TABLE1_MEASURED_N_PER_M
 _REUSED_PREFIXES = ("axis.", "loadcell.", "process.hardness", "process.youngs", "process.rake", "process.flank",
                     "process.calibration")
 _REUSED_KEYS = ("machine.seed", "machine.sample_hz", "machine.encoder_hz", "machine.oversample",
@@ -215,8 +217,7 @@ class LargeGrooveMachine(Device):
         """(TIR µm, phase deg, flute offset µm): tool 1 from tool.*, tool 2 seeded within 8–10 µm."""
         if p.i("machine.tool_instance") == 1:
             return p.f("tool.runout_um"), p.f("tool.runout_phase_deg"), p.f("tool.flute_offset_um")
-        rng = np.random.default_rng([p.i("machine.seed"), 7])
-        return float(rng.uniform(8.0, 10.0)), float(rng.uniform(-180.0, 180.0)), p.f("tool.flute_offset_um")
+        return (*second_tool_runout(p.i("machine.seed")), p.f("tool.flute_offset_um"))
 
     def _flutes(self, gamma_rad: float, feed_factor: float) -> Flutes:
         cos_t = math.cos(math.radians(self.tilt_deg)) * math.cos(gamma_rad)

@@ -34,6 +34,8 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_sim.cutting import (
+    TABLE1_AXIAL_N_PER_M,
+    TABLE1_RADIAL_N_PER_M,
     Material,
     chip_share,
     clayton_forces_n,
@@ -45,14 +47,9 @@ from firmware_sim.cutting import (
 
 ArrayF = npt.NDArray[np.float64]
 
-#: Table 1 (Hood 2003): the 0.8 mm × 4 mm tool's axial and radial stiffness (N/m).
-TABLE1_AXIAL_N_PER_M = 1_421_000.0
-TABLE1_RADIAL_N_PER_M = 98_930.0
+#: Table 1's tool: 0.8 mm × 4 mm (its stiffnesses: firmware_sim.cutting).
 TABLE1_DIAMETER_MM = 0.8
 TABLE1_LENGTH_MM = 4.0
-#: Table 1 measured normal stiffness at 25° (tool 1) and the Fig. 6 trend line (N/m).
-TABLE1_MEASURED_N_PER_M = 455_120.0
-FIG6_TREND_N_PER_M = 485_800.0
 
 
 def cos_normal_angle(tilt_deg: float, gamma_rad: npt.ArrayLike) -> ArrayF:

@@ -63,6 +63,9 @@ from firmware_sim.base import (
     pin_out,
 )
 from firmware_sim.cutting import (
+    FIG6_TREND_N_PER_M,
+    TABLE1_MEASURED_N_PER_M,
+    TOOL2_NORMAL_N_PER_M,
     CoupledCut,
     Material,
     ToolGeometry,
@@ -72,6 +75,7 @@ from firmware_sim.cutting import (
     flute_radial_offsets_um,
     flute_reach_um,
     normal_stiffness_n_per_m,
+    second_tool_runout,
 )
 from firmware_sim.dsp import NormalStream
 from firmware_sim.plant import zoh_terms
@@ -138,6 +142,12 @@ class Machine(Device):
               source="modelling choice"),
         Param("spindle.speed_rpm", 10_000.0, "rpm", 0.0, 60_000.0, "spindle speed from t = 0 (conditions frames change it)",
               source="Hood 2003 §4.2.1: 10,000 rpm; Westwind turbine max 60,000 rpm"),
+        Param("machine.tool_instance", 1, "", 1, 2,
+              "which physical tool (repeatability, §5.4): 1 = tool.runout_* and the Table 1 measured stiffness; "
+              "2 = the second tool: runout seeded within 8-10 um at a seeded phase (tool.runout_um and "
+              "tool.runout_phase_deg are then refused), normal stiffness 516,480 N/m (Fig. 6's trend is the "
+              "mean of the two tools) when tool.stiffness_source = measured",
+              source="§5.4, Table 1, Fig. 6, §4.3; docs/machine-model.md"),
         Param("tool.diameter_mm", 0.8, "mm", 0.05, 20.0, "ball end mill diameter", source="Hood 2003 §4"),
         Param("tool.flutes", 2, "", 1, 8, "number of flutes", source="Hood 2003 §4"),
         Param("tool.tilt_deg", 25.0, "deg", 0.0, 60.0, "tool tilt from the z axis", source="Hood 2003 §2.3, Fig. 19"),
@@ -273,10 +283,14 @@ class Machine(Device):
             p.f("tool.axial_stiffness_n_per_m"), p.f("tool.radial_stiffness_n_per_m"), tilt)
         source = p.s("tool.stiffness_source")
         k_custom = p.f("tool.true_stiffness_n_per_m")
-        if source != "custom" and k_custom != Params(self.PARAMS).f("tool.true_stiffness_n_per_m"):
+        defaults = Params(self.PARAMS)
+        if source != "custom" and k_custom != defaults.f("tool.true_stiffness_n_per_m"):
             raise ParamError(f"tool.true_stiffness_n_per_m = {k_custom:g} N/m does nothing with "
                              f"tool.stiffness_source={source}: add --set tool.stiffness_source=custom")
-        self.k_true = {"measured": 455_120.0, "trend": 485_800.0, "model": self.k_model, "custom": k_custom}[source]
+        tool2 = p.i("machine.tool_instance") == 2
+        k_measured = TOOL2_NORMAL_N_PER_M if tool2 else TABLE1_MEASURED_N_PER_M
+        self.k_true = {"measured": k_measured, "trend": FIG6_TREND_N_PER_M, "model": self.k_model,
+                       "custom": k_custom}[source]
         self.compliance_um_per_n = 1e6 / self.k_true
         # the physical tool's compliance: eq. 3's direction dependence (k_a, k_r) scaled to its
         # normal stiffness k_true; row z gives the tip's z deflection from the whole force
@@ -284,7 +298,16 @@ class Machine(Device):
                                             tilt, p.f("tool.tilt_azimuth_deg"))
         self.z_compliance_um_per_n: ArrayF = c_shape[2] * (self.compliance_um_per_n / c_shape[2, 2])
         self.min_chip_um = p.f("process.min_chip_um")
-        runout = (p.f("tool.runout_um"), p.f("tool.runout_phase_deg"), p.f("tool.flute_offset_um"), tilt)
+        if tool2:
+            for key in ("tool.runout_um", "tool.runout_phase_deg"):
+                if p.f(key) != defaults.f(key):
+                    raise ParamError(f"{key} does nothing with machine.tool_instance=2 (the second tool's runout "
+                                     "is seeded): drop it or use machine.tool_instance=1")
+            tir, phase = second_tool_runout(p.i("machine.seed"))
+        else:
+            tir, phase = p.f("tool.runout_um"), p.f("tool.runout_phase_deg")
+        self.runout_um, self.runout_phase_deg = tir, phase
+        runout = (tir, phase, p.f("tool.flute_offset_um"), tilt)
         self.offsets_um = flute_radial_offsets_um(self.flutes, *runout)
         self.reach_um = flute_reach_um(self.flutes, *runout)
         self._reach_list: list[float] = self.reach_um.tolist()

@@ -40,6 +40,8 @@ depth; all in m)::
     depth         ε_z = x̂ − d_d,        x̂ from daq_out    eq. 5 in z-up form; no encoder
     pmac-only     δ̂ = m·F̄_z/k_n, F̄_z the eq.-7 filtered ACC-28A F_z; applied like
                   deflection when ``pmac.pmac_only_apply``, else only logged
+    depth-pmac    ε_z = x̂ − d_d, x̂ = Fig. 2 depth of m_d·F̄_z (``pmac.depth_pmac_factor``):
+                  §5.2.1's predicted-depth experiment, run before the DAQ existed
 
 x and y always run position control; the laws act only during a Groove step, outside
 it z runs position control too. Following error (the readback and the limits) is
@@ -80,6 +82,7 @@ from firmware_sim.base import (
     pin_out,
 )
 from firmware_sim.blocks import FirstOrderFilter, Pid
+from firmware_sim.cutting import FIG2_A_UM_PER_N2, FIG2_B_UM_PER_N, normal_stiffness_n_per_m
 from firmware_sim.motion import (
     FEED_MM_PER_MIN,
     GROOVE_DEPTH_UM,
@@ -136,7 +139,7 @@ _AXES = ("x", "y", "z")
 #: Table 2 (Hood 2003): K_p [V/m], K_i [V/(m·s)], K_d [V·s/m] per axis.
 TABLE2_GAINS = {"x": (39_000.0, 190_000.0, 373.0), "y": (45_000.0, 1_400_000.0, 15.0),
                 "z": (48_000.0, 200_000.0, 422.0)}
-COMPENSATION_CHOICES = tuple(mode_to_text(m) for m in Mode)  # none, depth, deflection, pmac-only
+COMPENSATION_CHOICES = tuple(mode_to_text(m) for m in Mode)  # none, depth, deflection, pmac-only, depth-pmac
 
 
 def _axis_params(a: str) -> tuple[Param, ...]:
@@ -267,12 +270,6 @@ def program_duration_s(params: Mapping[str, ParamValue]) -> float:
     return min(d, stop) if stop > 0 else d
 
 
-def normal_stiffness_n_per_m(axial_n_per_m: float, radial_n_per_m: float, tilt_deg: float) -> float:
-    """Eq. 3–4: 1/k_n = cos²φ/k_a + sin²φ/k_r (419,565 N/m at 25° with Table 1's k_a, k_r)."""
-    phi = math.radians(tilt_deg)
-    return 1.0 / (math.cos(phi) ** 2 / axial_n_per_m + math.sin(phi) ** 2 / radial_n_per_m)
-
-
 #: Loop-rate log columns, in row order (see :meth:`Pmac.logs`).
 LOG_COLUMNS = (
     "loop_t_s",
@@ -282,7 +279,7 @@ LOG_COLUMNS = (
     "x_error_m", "y_error_m", "z_error_m",
     "x_p_v", "x_i_v", "x_d_v", "y_p_v", "y_i_v", "y_d_v", "z_p_v", "z_i_v", "z_d_v",
     "x_servo_v", "y_servo_v", "z_servo_v",
-    "fz_n", "fz_filtered_n", "pmac_deflection_m", "daq_value_um", "daq_filtered_um",
+    "fz_n", "fz_filtered_n", "pmac_deflection_m", "pmac_depth_m", "daq_value_um", "daq_filtered_um",
     "depth_desired_m", "compensation_m", "mode", "in_groove", "step", "state",
 )
 _STATE_CODE = {DeviceState.READY: 0, DeviceState.RUNNING: 1, DeviceState.DONE: 2, DeviceState.FAULT: 3}
@@ -335,6 +332,9 @@ class Pmac(Device):
         Param("pmac.multiplication_factor", 1.0, "", 0.0, 100.0,
               "pmac-only: factor on the filtered-force deflection (the thesis measured 2.90 with 1.0)",
               source="§5.2.1 (Hood 2003)"),
+        Param("pmac.depth_pmac_factor", 2.90, "", 0.0, 100.0,
+              "depth-pmac: factor on the eq.-7 filtered F_z before the Fig. 2 depth model (the peak force "
+              "the filtered mean stands for)", source="§5.2.1 (Hood 2003): the factor measured in the PMAC-only run"),
         Param("pmac.pmac_only_apply", False, doc="pmac-only: apply the predicted deflection (else only predict and log)",
               source="§5.2.1 (Hood 2003)"),
         Param("pmac.axial_stiffness_n_per_m", 1_421_000.0, "N/m", 1.0, 1e10, "PMAC's tool stiffness model: k_a",
@@ -400,6 +400,7 @@ class Pmac(Device):
         self.stiffness_n_per_m = normal_stiffness_n_per_m(
             p.f("pmac.axial_stiffness_n_per_m"), p.f("pmac.radial_stiffness_n_per_m"), p.f("pmac.tilt_deg"))
         self.multiplication_factor = p.f("pmac.multiplication_factor")
+        self.depth_pmac_factor = p.f("pmac.depth_pmac_factor")
         self.pmac_only_apply = p.b("pmac.pmac_only_apply")
         self.force_n_per_volt = p.f("pmac.force_n_per_volt")
         self.daq_um_per_volt = p.f("pmac.daq_um_per_volt")
@@ -490,6 +491,8 @@ class Pmac(Device):
         self._fz_n = fz
         fz_filt = self.filter.update(fz)
         pmac_defl = self.multiplication_factor * fz_filt / self.stiffness_n_per_m
+        f_hat = self.depth_pmac_factor * fz_filt if fz_filt > 0.0 else 0.0
+        pmac_depth = (FIG2_A_UM_PER_N2 * f_hat * f_hat + FIG2_B_UM_PER_N * f_hat) * 1e-6  # Fig. 2, m
         daq_um = conv[3] * self.daq_um_per_volt
         daq_f_um = self.daq_filter.update(daq_um) if self.daq_filter is not None else daq_um
         enc_prev = self.encoder_m
@@ -551,6 +554,8 @@ class Pmac(Device):
             elif mode is Mode.PMAC_ONLY and self.pmac_only_apply:
                 comp = pmac_defl
                 ez = fe2 - comp
+            elif mode is Mode.DEPTH_PMAC:
+                ez = pmac_depth - depth_d
         self._check_following_error(t_ns, outputs)
         # PIDs and DAC
         pids = self.pids
@@ -569,7 +574,7 @@ class Pmac(Device):
         self._rows.append((
             t_ns * 1e-9, des[0], des[1], des[2], enc[0], enc[1], enc[2], fe0, fe1, fe2, fe0, ey, ez,
             px.p_v, px.i_v, px.d_v, py.p_v, py.i_v, py.d_v, pz.p_v, pz.i_v, pz.d_v,
-            out[0], out[1], out[2], fz, fz_filt, pmac_defl, daq_um, daq_f_um, depth_d, comp,
+            out[0], out[1], out[2], fz, fz_filt, pmac_defl, pmac_depth, daq_um, daq_f_um, depth_d, comp,
             float(mode), float(in_groove), float(eng.step_index), float(_STATE_CODE[self.state]),
         ))
         return out

@@ -63,6 +63,7 @@ class Mode(enum.IntEnum):
     DEPTH = 1  # eq. 5: predicted depth
     DEFLECTION = 2  # eq. 6: predicted deflection
     PMAC_ONLY = 3  # force read on the PMAC's own A/D, filtered, times a factor
+    DEPTH_PMAC = 4  # eq. 5 on the PMAC alone: predicted depth from its filtered force times a factor
 
 
 class NodeState(enum.IntEnum):

@@ -9,7 +9,12 @@ import pytest
 from scipy import signal
 
 from firmware_sim.base import DeviceState, ParamError, Params
-from firmware_sim.cutting import chip_share, compliance_matrix_m_per_n, force_n_from_depth
+from firmware_sim.cutting import (
+    chip_share,
+    compliance_matrix_m_per_n,
+    force_n_from_depth,
+    second_tool_runout,
+)
 from firmware_sim.machine import Machine
 from firmware_sim.testing import ArrayInputs, CollectOutputs
 from protocols.frames import Command, Conditions, Control, Mode
@@ -311,3 +316,16 @@ def test_doubling_spindle_speed_halves_the_chip_and_lowers_the_force() -> None:
         w = float(chip_share(40.0, 5.0))
         assert ratio == pytest.approx(w * h / 5.0 + 1 - w, rel=0.03)  # x speed ±3 % under the cutting force
     assert ratios[1] < 0.85 * ratios[0]
+
+
+def test_second_tool_has_its_own_runout_and_stiffness() -> None:
+    one, two = make(), make(machine__tool_instance=2, machine__seed=3)
+    tir, phase = second_tool_runout(3)
+    assert 8.0 <= tir <= 10.0 and (two.runout_um, two.runout_phase_deg) == (tir, phase)
+    assert (one.runout_um, one.runout_phase_deg) == (9.0, 70.0)
+    # Fig. 6's trend line is the mean of the two tools' normal stiffness
+    assert (one.tool_stiffness_n_per_m + two.tool_stiffness_n_per_m) / 2 == pytest.approx(485_800.0, rel=1e-12)
+    assert not np.allclose(one.reach_um, two.reach_um)
+    # the second tool's runout is seeded: setting tool 1's runout would do nothing
+    with pytest.raises(ParamError, match=r"tool\.runout_phase_deg does nothing with machine\.tool_instance=2"):
+        make(machine__tool_instance=2, tool__runout_phase_deg=30.0)

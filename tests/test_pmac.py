@@ -8,6 +8,7 @@ import pytest
 from scipy import signal
 
 from firmware_sim.base import DeviceState, Inputs
+from firmware_sim.cutting import depth_um_from_force
 from firmware_sim.motion import (
     DepthProfile,
     Dwell,
@@ -107,7 +108,8 @@ def test_start_frames_then_stop_at_program_end() -> None:
 
 
 @pytest.mark.parametrize(("text", "mode"), [("none", Mode.NONE), ("depth", Mode.DEPTH),
-                                            ("deflection", Mode.DEFLECTION), ("pmac-only", Mode.PMAC_ONLY)])
+                                            ("deflection", Mode.DEFLECTION), ("pmac-only", Mode.PMAC_ONLY),
+                                            ("depth-pmac", Mode.DEPTH_PMAC)])
 def test_compensation_param_sets_the_mode_sent(text: str, mode: Mode) -> None:
     pm = make(pmac__compensation=text, pmac__program="sine-groove-2")
     out = run(pm, const_inputs(0.01), 0.01)
@@ -245,6 +247,24 @@ def test_pmac_only_predicts_from_the_filtered_force_and_applies_on_request() -> 
     k_n = 1.0 / (np.cos(phi) ** 2 / 1_421_000 + np.sin(phi) ** 2 / 98_930)
     assert k_n == pytest.approx(419_565, abs=1)  # Table 1
     np.testing.assert_allclose(lg["pmac_deflection_m"], 2.9 * filt / k_n, rtol=1e-12)
+
+
+def test_depth_pmac_predicts_depth_from_its_own_filtered_force() -> None:
+    # §5.2.1: no DAQ; x̂ = Fig. 2 depth of 2.90 × the eq.-7 filtered F_z, ε = x̂ − d_d
+    fz_v = 1.0  # 2 N at 2 N/V
+    results = {}
+    for daq_v in (0.0, 5.0):  # the DAQ's analog out must not enter this law
+        pm = make(groove(50.0), pmac__compensation="depth-pmac")
+        out = run(pm, const_inputs(0.3, force_v=(0.0, 0.0, fz_v), daq_v=daq_v), 0.3)
+        lg = pm.logs()
+        f_hat = 2.90 * lg["fz_filtered_n"]
+        np.testing.assert_allclose(lg["pmac_depth_m"], depth_um_from_force(f_hat) * 1e-6, rtol=1e-12, atol=1e-18)
+        g = in_groove(pm)
+        np.testing.assert_allclose(lg["z_error_m"][g], lg["pmac_depth_m"][g] - lg["depth_desired_m"][g], rtol=1e-12)
+        results[daq_v] = z_servo_in_groove(out, pm)
+    np.testing.assert_array_equal(results[0.0], results[5.0])
+    # the filtered 2 N × 2.90 predicts ~ 29 µm by the end, short of 50 µm: the law drives deeper (−z)
+    assert np.all(results[0.0][-50:] < 0.0)
 
 
 # --- faults ---------------------------------------------------------------------------------------

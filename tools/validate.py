@@ -47,6 +47,11 @@ AIR = {"workpiece.z_offset_um": -500.0}
 ISOTROPIC = {"tool.radial_stiffness_n_per_m": 1_421_000.0}
 SOFT = {"tool.stiffness_source": "custom", "tool.true_stiffness_n_per_m": 227_560.0}
 FAST = {"spindle.speed_rpm": 20_000, "pmac.spindle_rpm": 20_000}
+#: the PMAC's eq. 7 filter at α = 0.9 (τ = 12 ms) instead of 0.99 (τ = 0.13 s)
+FAST_FILTER = {"pmac.alpha": 0.9}
+TOOL2 = {"machine.tool_instance": 2}
+#: a z slide the cutting force cannot move (100× the assumed 100 kg): no load for the servo to hold
+HEAVY_Z = {"axis.z.mass_kg": 10_000.0}
 
 
 @dataclass(frozen=True)
@@ -90,6 +95,15 @@ RUNS: dict[str, RunSpec] = {
     "sine2_defl_noform": RunSpec("sine-groove-2", "deflection", NOFORM),
     "air_lin": RunSpec("linear-groove", "none", AIR),
     "air_sine2": RunSpec("sine-groove-2", "none", AIR),
+    "lin_depthpmac": RunSpec("linear-groove", "depth-pmac"),
+    "lin_depthpmac_fast": RunSpec("linear-groove", "depth-pmac", FAST_FILTER),
+    "lin_depthpmac_fast_dropout": RunSpec("linear-groove", "depth-pmac", {**FAST_FILTER, **DROPOUT}),
+    "touch_depthpmac": RunSpec("linear-groove", "depth-pmac", {"pmac.program": "touch-off-groove"}, 4.0),
+    "lin_defl_tool2": RunSpec("linear-groove", "deflection", TOOL2),
+    "sine1_defl_tool2": RunSpec("sine-groove-1", "deflection", TOOL2),
+    "sine2_defl_tool2": RunSpec("sine-groove-2", "deflection", TOOL2),
+    "lin_none_heavy": RunSpec("linear-groove", "none", HEAVY_Z),
+    "lin_defl_heavy": RunSpec("linear-groove", "deflection", HEAVY_Z),
     "lin_none_soft": RunSpec("linear-groove", "none", SOFT),
     "lin_none_20krpm": RunSpec("linear-groove", "none", FAST, 4.0),
     "lin_none_10krpm_short": RunSpec("linear-groove", "none", {}, 4.0),
@@ -407,6 +421,24 @@ def rows() -> list[Row]:
                        "faults": float(len(R["lin_depth_nofilter_dropout"]["summary"]["faults"]))},
             lambda S: f"plunges {S.f('pl', 1, 'µm')} below the desired depth; {S.f('faults', 0)} fault frames",
             lambda q: q["pl"] > 5))
+    for n, label, judged in (("lin_depthpmac", "thesis settings: α = 0.99, ×2.90", True),
+                             ("lin_depthpmac_fast", "faster PMAC filter α = 0.9 (τ = 12 ms; not the thesis's)", False)):
+        add(Row(f"predicted depth on the PMAC alone (§5.2.1: filtered F_z × factor → Fig. 2), {label}",
+                "14 → 8 µm (43 % less); ~1 of 35 runs acceptable", "20–70 % less" if judged else "", cmd(n),
+                ("lin_none", n),
+                lambda R, n=n: {"e0": _err(R, "lin_none"), "e": _err(R, n), "red": 100 * (1 - _err(R, n) / _err(R, "lin_none")),
+                                "faults": float(len(R[n]["summary"]["faults"]))},
+                lambda S: f"{S.f('e0', 1)} → {S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}; "
+                          f"{S.f('faults', 0)} fault frames",
+                (lambda q: 20 <= q["red"] <= 70) if judged else None))
+    add(Row("… start transient: touch off at 0.1 N, then the groove (thesis settings)",
+            "zero desired depth but a measured force: backs away", "backs away > 0.5 µm", cmd("touch_depthpmac"),
+            ("touch_depthpmac",), lambda R: {"back": _e(R["touch_depthpmac"], "back_um")},
+            lambda S: f"backs away {S.f('back', 2, 'µm')}", lambda q: q["back"] > 0.5))
+    add(Row("… force drop-out at 8 s (α = 0.9)", "predicted depth → 0, the loop plunges", "plunge > 5 µm",
+            cmd("lin_depthpmac_fast_dropout"), ("lin_depthpmac_fast_dropout",),
+            lambda R: {"pl": _e(R["lin_depthpmac_fast_dropout"], "plunge_um")},
+            lambda S: f"plunges {S.f('pl', 1, 'µm')} below the desired depth", lambda q: q["pl"] > 5))
     touch = tuple(f"touch_depth_{n:g}" for n in TOUCH_N)
 
     def touch_q(R: Mapping[str, Mapping[str, Any]]) -> Quantities:
@@ -419,7 +451,7 @@ def rows() -> list[Row]:
             "backing away grows with the contact, > 1 µm at 2 N", RUNS[touch[2]].command(), touch, touch_q,
             lambda S: "backs away " + ", ".join(f"{S.f(f'b{i}', 2, 'µm')} at {n:g} N" for i, n in enumerate(TOUCH_N)),
             lambda q: q["grows"] > 0.5))
-    for k, label, prog in (("sine1", "one-period sine", "sine-groove-1"), ("sine2", "two-period sine", "sine-groove-2")):
+    for k, label in (("sine1", "one-period sine"), ("sine2", "two-period sine")):
         add(Row(f"{label}: compensated max error (uncompensated)", "larger than the slot", "larger than slot",
                 cmd(f"{k}_defl"), (f"{k}_defl", f"{k}_none", "lin_defl"),
                 lambda R, k=k: {"e": _err(R, f"{k}_defl"), "u": _err(R, f"{k}_none"), "l": _err(R, "lin_defl")},
@@ -439,6 +471,22 @@ def rows() -> list[Row]:
         add(Row(f"z-axis transients, {label} profile, non-cutting (§5.6.2)", f"{fig} (its scale is lost)", "",
                 cmd(n), (n,), lambda R, n=n: {"mx": _e(R[n], "z_ferr_max_um"), "rms": _e(R[n], "z_ferr_rms_um")},
                 lambda S: f"z following error max {S.f('mx', 2, 'µm')}, rms {S.f('rms', 2, 'µm')}"))
+    for groove, k in (("linear", "lin"), ("one-period sine", "sine1"), ("two-period sine", "sine2")):
+        add(Row(f"repeatability (§5.4): tool 1 vs tool 2, {groove}, deflection compensation",
+                "tool 1's errors below tool 2's (Figs. 35–37)", "tool 1 below tool 2", cmd(f"{k}_defl_tool2"),
+                (f"{k}_defl", f"{k}_defl_tool2"),
+                lambda R, k=k: {"a": _err(R, f"{k}_defl"), "b": _err(R, f"{k}_defl_tool2")},
+                lambda S: f"max error {S.f('a', 1)} (tool 1) vs {S.f('b', 1, 'µm')} (tool 2)",
+                lambda q: q["a"] < q["b"]))
+    for run, base, table in (("lin_none_heavy", "lin_none", "4"), ("lin_defl_heavy", "lin_defl", "5")):
+        add(Row(f"Table {table}: integral term and servo voltage vs profile, and with a z slide the cutting "
+                "force cannot move (100× mass)", "−0.29 / +0.05" if table == "4" else "−0.30 / +0.02",
+                "|r| falls (the cause)", cmd(run), (base, run),
+                lambda R, run=run, base=base: {
+                    "i": R[base]["extra"]["correlation"]["i_error"], "v": R[base]["extra"]["correlation"]["servo_voltage"],
+                    "ih": R[run]["extra"]["correlation"]["i_error"], "vh": R[run]["extra"]["correlation"]["servo_voltage"]},
+                lambda S: f"r_I {S.f('i', 2)}, r_V {S.f('v', 2)} → heavy slide r_I {S.f('ih', 2)}, r_V {S.f('vh', 2)}",
+                lambda q: abs(q["ih"]) < abs(q["i"]) and abs(q["vh"]) < abs(q["v"])))
     add(Row("old vs improved maximum capture (compensated)", "improved: better profile (Fig. 47)",
             "improved smaller", cmd("lin_defl_improved"), ("lin_defl", "lin_defl_improved"),
             lambda R: {"a": _err(R, "lin_defl"), "b": _err(R, "lin_defl_improved"),
@@ -662,7 +710,7 @@ def sampling_table(results: Results) -> list[str]:
         assert sp is not None
         lines.append(f"| DAQ {hz} Hz | {hz * 60 / 10000:.1f} | {sp.f('c', 1, '%')} | {sp.f('e', 1, 'µm')} | "
                      f"`{cmd(n)}` |")
-    return lines + ["", "![sampling](img/validation_sampling.png)", ""]
+    return [*lines, "", "![sampling](img/validation_sampling.png)", ""]
 
 
 THESIS_T45 = {"unfiltered_force": (-0.4808, -0.4623), "filtered_force": (-0.5134, -0.4936),
@@ -685,7 +733,7 @@ def correlation_tables(results: Results) -> list[str]:
              "| variable | thesis T4 (uncomp.) | emulator | thesis T5 (comp.) | emulator |", "|---|---|---|---|---|"]
     for k, (t4, t5) in THESIS_T45.items():
         lines.append(f"| {k} | {t4} | {c4.f(k, 3)} | {t5} | {c5.f(k, 3)} |")
-    return lines + [""]
+    return [*lines, ""]
 
 
 def run_summaries(results: Results) -> list[str]:
@@ -700,7 +748,7 @@ def run_summaries(results: Results) -> list[str]:
         assert sp is not None
         lines.append(f"| {n} | {sp.f('e', 2)} | {sp.f('r', 2)} | {sp.f('p', 2)} | {sp.f('m', 2)} | "
                      f"{sp.mean['w']:.1f} |")
-    return lines + [""]
+    return [*lines, ""]
 
 
 def reading(results: Results) -> list[str]:

@@ -24,6 +24,7 @@ class Compensation(enum.Enum):
     DEPTH = "depth"
     DEFLECTION = "deflection"
     PMAC_ONLY = "pmac-only"
+    DEPTH_PMAC = "depth-pmac"
 
 
 @dataclass(frozen=True)
