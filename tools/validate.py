@@ -50,6 +50,8 @@ FAST = {"spindle.speed_rpm": 20_000, "pmac.spindle_rpm": 20_000}
 #: the PMAC's eq. 7 filter at α = 0.9 (τ = 12 ms) instead of 0.99 (τ = 0.13 s)
 FAST_FILTER = {"pmac.alpha": 0.9}
 TOOL2 = {"machine.tool_instance": 2}
+#: equal flutes: no runout, so the peak force and the groove come from the same pass shape
+NO_RUNOUT = {"tool.runout_um": 0.0}
 #: a z slide the cutting force cannot move (100× the assumed 100 kg): no load for the servo to hold
 HEAVY_Z = {"axis.z.mass_kg": 10_000.0}
 
@@ -102,6 +104,8 @@ RUNS: dict[str, RunSpec] = {
     "lin_defl_tool2": RunSpec("linear-groove", "deflection", TOOL2),
     "sine1_defl_tool2": RunSpec("sine-groove-1", "deflection", TOOL2),
     "sine2_defl_tool2": RunSpec("sine-groove-2", "deflection", TOOL2),
+    "lin_defl_norunout": RunSpec("linear-groove", "deflection", NO_RUNOUT),
+    "lin_defl_improved_norunout": RunSpec("linear-groove", "deflection", {"daq.capture": "improved", **NO_RUNOUT}),
     "lin_none_heavy": RunSpec("linear-groove", "none", HEAVY_Z),
     "lin_defl_heavy": RunSpec("linear-groove", "deflection", HEAVY_Z),
     "lin_none_soft": RunSpec("linear-groove", "none", SOFT),
@@ -119,12 +123,21 @@ for _hz in SAMPLE_RATES:
     RUNS[f"rate_defl_{_hz}"] = RunSpec("linear-groove", "deflection", {"daq.sample_hz": _hz, "daq.capture": "improved"})
 
 
+#: the feed-drive rig's own modules: no groove run imports them
+FEED_DRIVE_SOURCES = ("firmware_sim/cascade.py", "firmware_sim/feed_drive.py", "firmware_sim/trajectory.py",
+                      "bridge/analysis/feed_drive.py", "protocols/feed_drive_wires.py")
+
+
 def code_fingerprint() -> str:
-    """SHA-256 (12 hex) of the simulator's source and :data:`METRICS_VERSION`."""
+    """SHA-256 (12 hex) of the simulator's source (less :data:`FEED_DRIVE_SOURCES`) and
+    :data:`METRICS_VERSION`."""
     h = hashlib.sha256(f"metrics {METRICS_VERSION}".encode())
     for pkg in ("firmware_sim", "protocols", "bridge"):
         for f in sorted((REPO / pkg).rglob("*.py")):
-            h.update(str(f.relative_to(REPO)).encode())
+            rel = f.relative_to(REPO).as_posix()
+            if rel in FEED_DRIVE_SOURCES:
+                continue
+            h.update(rel.encode())
             h.update(f.read_bytes())
     return h.hexdigest()[:12]
 
@@ -179,6 +192,15 @@ def run_metrics(rig: Any, out: Any, d: Any) -> dict[str, Any]:
     flutes = int(rig.params["tool.flutes"])
     x["flute_force_n"] = [float(np.mean(pf[win & (fl == j)])) if np.any(win & (fl == j)) else 0.0
                           for j in range(flutes)]
+    x["flute_deflection_um"] = [float(np.mean(m["pass_deflection_um"][win & (fl == j)]))
+                                if np.any(win & (fl == j)) else 0.0 for j in range(flutes)]
+    x["flute_bottom_um"] = [float(np.mean((m["pass_bottom_um"] - m["pass_z_um"])[win & (fl == j)]))
+                            if np.any(win & (fl == j)) else float("nan") for j in range(flutes)]
+    # the z deflection beyond F_z/k: the feed force's share through the tool's cross-compliance
+    k_true = float(m["tool_stiffness_n_per_m"][0])
+    ok = win & (pf > 0.1)
+    x["feed_force_lift"] = float(np.mean(m["pass_deflection_um"][ok] / (pf[ok] * 1e6 / k_true)) - 1.0) \
+        if ok.any() else float("nan")
     top = max(x["flute_force_n"])
     x["flutes_cutting"] = int(sum(f > 0.05 * top for f in x["flute_force_n"])) if top > 0 else 0
     # tooth-pass line of the true z force (after the first second), any frequency above 20 Hz
@@ -271,7 +293,10 @@ def run_all(names: Sequence[str], seeds: Sequence[int], out: Path, workers: int)
             futs = {pool.submit(run_one, n, s, str(out), fp, s == seeds[0]): (n, s) for n, s in todo}
             for fut in as_completed(futs):
                 n, s = futs[fut]
-                results[s][n] = fut.result()
+                try:
+                    results[s][n] = fut.result()
+                except Exception as exc:  # one broken run leaves its rows out, not the whole document
+                    print(f"run {n} at seed {s} failed: {type(exc).__name__}: {exc}", file=sys.stderr)
                 bar.update()
     return results
 
@@ -421,6 +446,18 @@ def rows() -> list[Row]:
                        "faults": float(len(R["lin_depth_nofilter_dropout"]["summary"]["faults"]))},
             lambda S: f"plunges {S.f('pl', 1, 'µm')} below the desired depth; {S.f('faults', 0)} fault frames",
             lambda q: q["pl"] > 5))
+    touch = tuple(f"touch_depth_{n:g}" for n in TOUCH_N)
+
+    def touch_q(R: Mapping[str, Mapping[str, Any]]) -> Quantities:
+        b = [_e(R[n], "back_um") for n in touch]
+        return {**{f"b{i}": v for i, v in enumerate(b)},
+                "grows": float(all(b1 >= b0 for b0, b1 in itertools.pairwise(b)) and b[-1] > 1.0)}
+
+    add(Row("predicted-depth start transient: touch off, then the groove from the contact",
+            "zero desired depth but a measured force: the loop backs away (significant start error)",
+            "backing away grows with the contact, > 1 µm at 2 N", RUNS[touch[2]].command(), touch, touch_q,
+            lambda S: "backs away " + ", ".join(f"{S.f(f'b{i}', 2, 'µm')} at {n:g} N" for i, n in enumerate(TOUCH_N)),
+            lambda q: q["grows"] > 0.5))
     for n, label, judged in (("lin_depthpmac", "thesis settings: α = 0.99, ×2.90", True),
                              ("lin_depthpmac_fast", "faster PMAC filter α = 0.9 (τ = 12 ms; not the thesis's)", False)):
         add(Row(f"predicted depth on the PMAC alone (§5.2.1: filtered F_z × factor → Fig. 2), {label}",
@@ -439,18 +476,6 @@ def rows() -> list[Row]:
             cmd("lin_depthpmac_fast_dropout"), ("lin_depthpmac_fast_dropout",),
             lambda R: {"pl": _e(R["lin_depthpmac_fast_dropout"], "plunge_um")},
             lambda S: f"plunges {S.f('pl', 1, 'µm')} below the desired depth", lambda q: q["pl"] > 5))
-    touch = tuple(f"touch_depth_{n:g}" for n in TOUCH_N)
-
-    def touch_q(R: Mapping[str, Mapping[str, Any]]) -> Quantities:
-        b = [_e(R[n], "back_um") for n in touch]
-        return {**{f"b{i}": v for i, v in enumerate(b)},
-                "grows": float(all(b1 >= b0 for b0, b1 in itertools.pairwise(b)) and b[-1] > 1.0)}
-
-    add(Row("predicted-depth start transient: touch off, then the groove from the contact",
-            "zero desired depth but a measured force: the loop backs away (significant start error)",
-            "backing away grows with the contact, > 1 µm at 2 N", RUNS[touch[2]].command(), touch, touch_q,
-            lambda S: "backs away " + ", ".join(f"{S.f(f'b{i}', 2, 'µm')} at {n:g} N" for i, n in enumerate(TOUCH_N)),
-            lambda q: q["grows"] > 0.5))
     for k, label in (("sine1", "one-period sine"), ("sine2", "two-period sine")):
         add(Row(f"{label}: compensated max error (uncompensated)", "larger than the slot", "larger than slot",
                 cmd(f"{k}_defl"), (f"{k}_defl", f"{k}_none", "lin_defl"),
@@ -493,6 +518,11 @@ def rows() -> list[Row]:
                        "ra": _s(R["lin_defl"], "rms_error_um"), "rb": _s(R["lin_defl_improved"], "rms_error_um")},
             lambda S: f"max {S.f('a', 1)} → {S.f('b', 1, 'µm')}, rms {S.f('ra', 2)} → {S.f('rb', 2, 'µm')}",
             lambda q: q["b"] < q["a"]))
+    add(Row("… with equal flutes (no runout): the capture's reading and the groove come from the same pass",
+            "—", "improved smaller", cmd("lin_defl_improved_norunout"),
+            ("lin_defl_norunout", "lin_defl_improved_norunout"),
+            lambda R: {"a": _err(R, "lin_defl_norunout"), "b": _err(R, "lin_defl_improved_norunout")},
+            lambda S: f"max {S.f('a', 1)} → {S.f('b', 1, 'µm')}", lambda q: q["b"] < q["a"]))
     add(Row("halving the tool stiffness: groove deflection per newton of captured force (regression along x)",
             "δ = F/k", "×2 ± 10 %", cmd("lin_none_soft"), ("lin_none", "lin_none_soft"),
             lambda R: {"a": _e(R["lin_none"], "deflection_per_captured_n_um"),
