@@ -144,9 +144,16 @@ SENSITIVITY: dict[str, Any] = {
     "eq. 12 numerator c = 8": {"pmac.t_iv_numerator": 8.0},
     "eq. 12 numerator c = 16": {"pmac.t_iv_numerator": 16.0},
     "no load torque": {"feed_drive.load_profile": "none"},
-    "load applied 0.3 s before the move": {"pmac.move_start_s": 0.3, "feed_drive.paper_load_step_s": 0.5},
+    # the load settled before the move: 2 s = 8 forming position-loop time constants (1/K_PP = 0.25 s)
+    "settled pre-load: 5.39 N·m from t = 0, move at 2 s, 6.66 N·m 0.2 s into it":
+        {"pmac.move_start_s": 2.0, "feed_drive.paper_load_step_s": 2.2},
+    "settled pre-load 6.66 N·m, no step in the move": {"pmac.move_start_s": 2.0, "feed_drive.paper_load_step_s": 0.0},
     "velocity feed-forward 1.0": {"pmac.velocity_ff": 1.0},
     "velocity feed-forward 1.0, no load": {"pmac.velocity_ff": 1.0, "feed_drive.load_profile": "none"},
+    "velocity feed-forward 1.0, settled pre-load, 6.66 N·m 0.2 s into the move":
+        {"pmac.velocity_ff": 1.0, "pmac.move_start_s": 2.0, "feed_drive.paper_load_step_s": 2.2},
+    "velocity feed-forward 1.0, settled pre-load 6.66 N·m, no step":
+        {"pmac.velocity_ff": 1.0, "pmac.move_start_s": 2.0, "feed_drive.paper_load_step_s": 0.0},
     "PI velocity loop (b = 1)": {"pmac.velocity_setpoint_weight": 1.0},
     "eq. 12 numerator 2.3 (Yaskawa Σ-II minimum)": {"pmac.t_iv_numerator": 2.3},
     "milling T_IV = 20 ms (Yaskawa factory Pn101)": {"pmac.t_iv_s": 0.02, "_only": "milling"},
@@ -174,6 +181,7 @@ def sensitivity(runtime: str) -> list[dict[str, Any]]:
                 v["pmac.tuning"] = t
             c, d, p, _ = run(v, runtime)
             res[t] = feed_drive_summary(c, d, p)
+            res[t]["pre_move_error_um"] = pre_move_error_um(d, p)
         m, f = res["milling"], res["forming"]
         rows.append({
             "case": name,
@@ -183,8 +191,46 @@ def sensitivity(runtime: str) -> list[dict[str, Any]]:
             "osc_milling": m["velocity_oscillation_mm_per_min"], "osc_forming": f["velocity_oscillation_mm_per_min"],
             "over_milling_um": m["overshoot_um"], "over_forming_um": f["overshoot_um"],
             "ss_milling_um": m["steady_state_error_um"], "ss_forming_um": f["steady_state_error_um"],
+            "pre_move_milling_um": m["pre_move_error_um"], "pre_move_forming_um": f["pre_move_error_um"],
         })
     return rows
+
+
+def pre_move_error_um(logs_drive: Logs, params: Any, window_s: float = 0.1) -> float:
+    """Largest |x| (µm) of the move axis over the ``window_s`` before the move starts (the
+    reference is still at 0 then): how far from settled a pre-loaded axis is; NaN for a move at t = 0."""
+    t0 = float(params["pmac.move_start_s"])
+    t = logs_drive["t_s"]
+    sel = (t >= t0 - window_s) & (t < t0)
+    if t0 <= 0.0 or not sel.any():
+        return float("nan")
+    return float(np.max(np.abs(logs_drive[f"{params['pmac.move_axis']}_pos_mm"][sel]))) * 1e3
+
+
+def load_at_rest(runtime: str) -> dict[str, Any]:
+    """The paper's 5.39 N·m from t = 0 on a loop at rest (the move after the run's end): the push-back,
+    and its closed form d·max|impulse response of 1/(s³ + ω_v·s² + a0·(1 + K_PP·T_d)·s + a0·K_PP)|."""
+    from scipy import signal
+
+    from firmware_sim.feed_drive import MASS_KG, axis_inertia_kg_m2
+
+    j = axis_inertia_kg_m2("x", MASS_KG["x"])
+    t_d = 500.0 * 250e-6 / 128.0
+    out: dict[str, Any] = {}
+    for t, (kpp, kpv) in (("milling", (40.0, 60.0)), ("forming", (4.0, 15.0))):
+        emu = {}
+        for name, extra in (("friction", {}), ("frictionless", _FRICTIONLESS)):
+            _, d, _, _ = run({"pmac.tuning": t, "pmac.move_start_s": 1.0, "pmac.stop_after_s": 0.5, **extra}, runtime)
+            emu[name] = float(np.max(np.abs(d["x_pos_mm"]))) * 1e3
+        wv = 2.0 * math.pi * kpv
+        a0 = wv * wv / 4.0
+        tq = np.linspace(0.0, 0.5, 50_001)
+        _, y = signal.impulse(signal.lti([1.0], [1.0, wv, a0 * (1.0 + kpp * t_d), a0 * kpp]), T=tq)
+        out[t] = {"push_back_um": emu, "closed_form_um": 5.39 / j * float(np.max(np.abs(y))) * 6e-3 / (2 * math.pi) * 1e6}
+    out["ratio"] = {"emulator": out["forming"]["push_back_um"]["frictionless"] / out["milling"]["push_back_um"]["frictionless"],
+                    "closed_form": out["forming"]["closed_form_um"] / out["milling"]["closed_form_um"],
+                    "k_pv_ratio_squared": (60.0 / 15.0) ** 2}
+    return out
 
 
 def closed_forms() -> dict[str, dict[str, float]]:
@@ -372,6 +418,7 @@ def main(argv: list[str] | None = None) -> int:
         result["hemisphere"] = {t: r["summary"] for t, r in hemi.items()}
     if args.sensitivity:
         result["sensitivity"] = sensitivity(args.runtime)
+        result["load_at_rest"] = load_at_rest(args.runtime)
     text = json.dumps(_jsonable(result), indent=1)
     print(text)
     if args.json is not None:

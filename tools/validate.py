@@ -73,7 +73,12 @@ class RunSpec:
 
 
 def _cli(v: Any) -> str:
-    return str(v).lower() if isinstance(v, bool) else f"{v:g}" if isinstance(v, float) else str(v)
+    """A --set value as a user would type it: true/false, 1421000 (not 1.421e+06), 0.4."""
+    if isinstance(v, bool):
+        return str(v).lower()
+    if isinstance(v, float):
+        return str(int(v)) if v.is_integer() and abs(v) < 1e15 else repr(v)
+    return str(v)
 
 
 RUNS: dict[str, RunSpec] = {
@@ -272,8 +277,10 @@ def run_one(name: str, seed: int, out_dir: str, fingerprint: str, keep_arrays: b
 Results = dict[int, dict[str, dict[str, Any]]]
 
 
-def run_all(names: Sequence[str], seeds: Sequence[int], out: Path, workers: int) -> Results:
-    """Every (run, seed), from the cache where its fingerprint matches, else run in a process pool."""
+def run_all(names: Sequence[str], seeds: Sequence[int], out: Path, workers: int, *, cached_only: bool = False
+            ) -> Results:
+    """Every (run, seed), from the cache where its fingerprint matches, else run in a process pool
+    (``cached_only``: only what the cache holds)."""
     fp = code_fingerprint()
     results: Results = {s: {} for s in seeds}
     todo: list[tuple[str, int]] = []
@@ -286,7 +293,9 @@ def run_all(names: Sequence[str], seeds: Sequence[int], out: Path, workers: int)
                 results[s][n] = cached
             else:
                 todo.append((n, s))
-    if todo:
+    if todo and cached_only:
+        print(f"{len(todo)} of {len(todo) + sum(map(len, results.values()))} runs not cached: left out", file=sys.stderr)
+    elif todo:
         from tqdm import tqdm
 
         with ProcessPoolExecutor(workers) as pool, tqdm(total=len(todo), desc="validation runs") as bar:
@@ -781,9 +790,164 @@ def run_summaries(results: Results) -> list[str]:
     return [*lines, ""]
 
 
+def _m(results: Results, fn: Callable[[Mapping[str, Mapping[str, Any]]], float], *needs: str) -> float:
+    """Mean over the seeds that have ``needs`` of one number (NaN if none has)."""
+    vals = [fn(results[s]) for s in results if all(n in results[s] for n in needs)]
+    return float(np.mean(vals)) if vals else float("nan")
+
+
+def _more(a: float, b: float, more: str, less: str) -> str:
+    return more if a > b else less
+
+
 def reading(results: Results) -> list[str]:
-    """The prose under the table: every number from the runs (means over the seeds)."""
-    return []
+    """The prose under the table: every number is a mean over the seeds of these runs."""
+    from firmware_sim.base import Params
+    from firmware_sim.cutting import (
+        TABLE1_MEASURED_N_PER_M,
+        TOOL2_NORMAL_N_PER_M,
+        flute_radial_offsets_um,
+        normal_stiffness_n_per_m,
+    )
+    from firmware_sim.machine import Machine
+
+    mp = Params(Machine.PARAMS)
+
+    def m(fn: Callable[[Mapping[str, Mapping[str, Any]]], float], *needs: str) -> float:
+        return _m(results, fn, *needs)
+
+    def ex(run: str, key: str, i: int | None = None) -> float:
+        return m(lambda R: float(R[run]["extra"][key] if i is None else R[run]["extra"][key][i]), run)
+
+    def err(run: str) -> float:
+        return m(lambda R: _err(R, run), run)
+
+    out = ["## Reading the rows", ""]
+    k_n = normal_stiffness_n_per_m(1_421_000.0, 98_930.0, 25.0)
+    if {"lin_none", "lin_pmaconly", "lin_pmaconly_iso"} <= set(results[min(results)]):
+        f = [ex("lin_none", "flute_force_n", j) for j in (0, 1)]
+        dfl = [ex("lin_none", "flute_deflection_um", j) for j in (0, 1)]
+        bot = [ex("lin_none", "flute_bottom_um", j) for j in (0, 1)]
+        low = int(np.argmin(bot))
+        mf = m(lambda R: _s(R["lin_pmaconly"], "multiplication_factor"), "lin_pmaconly")
+        mf_iso = m(lambda R: _s(R["lin_pmaconly_iso"], "multiplication_factor"), "lin_pmaconly_iso")
+        lift = ex("lin_none", "feed_force_lift")
+        mf_lo = min(_s(results[s]["lin_pmaconly"], "multiplication_factor") for s in results if "lin_pmaconly" in results[s])
+        mf_hi = max(_s(results[s]["lin_pmaconly"], "multiplication_factor") for s in results if "lin_pmaconly" in results[s])
+        out += [
+            "* **The multiplication factor comes from the groove's envelope and the feed force.** The surface is "
+            "the envelope of every flute pass (no rule picks one). Over the deepest tenth of the slot the two "
+            f"flutes carry {f[0]:.2f} and {f[1]:.2f} N at the slot bottom and deflect {dfl[0]:.1f} and "
+            f"{dfl[1]:.1f} µm; with their runout reach their tips sit {bot[0]:.1f} and {bot[1]:.1f} µm above the "
+            f"slide, so flute {low} — the one with the {_more(f[low], f[1 - low], 'larger', 'smaller')} force — "
+            "leaves the bottom, while the DAQ captures, and the factor scales the PMAC's filtered mean to, the "
+            "larger peak. The tool's cross-compliance lifts the tip under the slot wall's push along the feed by "
+            f"{100 * lift:.0f} % beyond F_z/k (machine-model.md). An isotropic tool of the same normal stiffness "
+            f"(no lift) gives a factor of {mf_iso:.2f}; the Table 1 tool gives {mf:.2f} (thesis 2.90). The factor "
+            "rests on two things the thesis does not state: the lean of the shank (along the feed here; against "
+            "it the row above shows the factor collapse, the lift turning into a push down) and the runout "
+            f"phase. Its spread over the seeds ({mf_lo:.2f}–{mf_hi:.2f}) comes from the seeded surface form.",
+        ]
+        e0 = err("lin_none")
+        pred = m(lambda R: _s(R["lin_pmaconly"], "max_predicted_deflection_um"), "lin_pmaconly")
+        meas = m(lambda R: _s(R["lin_pmaconly"], "max_measured_deflection_um"), "lin_pmaconly")
+        out += [
+            f"* **The uncompensated error ({e0:.1f} µm against the thesis's ~25–27 µm)** is the deflection left in "
+            f"the groove ({meas:.1f} µm against 26.86 µm). The PMAC's filtered force at the deepest point, "
+            f"{pred:.2f} µm × k_n = {pred * k_n * 1e-6:.2f} N, is {100 * (1 - pred / 9.23):.0f} % below the thesis's "
+            f"(9.23 µm × k_n = {9.23 * k_n * 1e-6:.2f} N): the emulated cut pushes {_more(pred, 9.23, 'harder', 'less hard')} "
+            "at the end of the ramp than the thesis's, and the deflection scales with the force. The force "
+            "magnitude is Fig. 2's, at the depth the deflected tool really cuts; nothing was scaled to close the gap.",
+        ]
+    if {"lin_none", "lin_depth_nofilter", "lin_depthpmac", "lin_depthpmac_fast"} <= set(results[min(results)]):
+        e0 = err("lin_none")
+        e_d, e_p, e_pf = err("lin_depth_nofilter"), err("lin_depthpmac"), err("lin_depthpmac_fast")
+        out += [
+            "* **Predicted depth.** With the DAQ's prediction and without the PMAC's filter the depth law takes "
+            f"the error from {e0:.1f} to {e_d:.1f} µm ({100 * (1 - e_d / e0):.0f} % less; the thesis's one "
+            "acceptable run of ~35: 43 %). On the PMAC alone (§5.2.1's experiment, the filtered F_z × 2.90 through "
+            f"Fig. 2) the eq. 7 filter, τ = 0.13 s, sits inside a 14 Hz position loop: the loop oscillates with a "
+            f"growing amplitude and ends at {e_p:.1f} µm with following-error faults — not acceptable, as 34 of the "
+            f"thesis's ~35 runs were; its 14 → 8 µm does not come out. A ten times faster filter (α = 0.9) survives "
+            f"at {e_pf:.1f} µm ({100 * (1 - e_pf / e0):.0f} % less). The start transient (backing away at zero "
+            "desired depth) and the plunge on a drop-out come out as the thesis describes.",
+        ]
+    need = {"sine1_defl", "sine2_defl", "lin_defl", "sine1_defl_nofilter", "sine2_defl_nofilter",
+            "sine1_defl_noform", "sine2_defl_noform", "air_sine2"}
+    if need <= set(results[min(results)]):
+        tau_s = (1 / 752.0) * 0.99 / 0.01
+        parts = []
+        for k, w in (("sine1", 2 * math.pi / 12.0), ("sine2", 4 * math.pi / 12.0)):
+            parts.append(f"{err(f'{k}_defl'):.1f} µm ({math.degrees(math.atan(w * tau_s)):.0f}° of filter lag at "
+                         f"{w:.2f} rad/s; {err(f'{k}_defl_nofilter'):.1f} µm without the filters, "
+                         f"{err(f'{k}_defl_noform'):.1f} µm without the surface form)")
+        out += [
+            "* **Sine grooves.** Compensated, the one- and two-period grooves end at " + " and ".join(parts) +
+            f", against {err('lin_defl'):.1f} µm for the slot. The z axis itself tracks the two-period profile "
+            f"within {ex('air_sine2', 'z_ferr_max_um'):.2f} µm without cutting (§5.6.2's non-cutting run): the "
+            "identified axis (Table 2's PID on the plant fitted to Table 3 and Fig. 11) has no transients of the "
+            "size the thesis's Figs. 31/34 suggest (±20–40 µm axes), and neither friction nor amplifier limits "
+            "can be identified from the surviving text (Figs. 50–51 are captions only). The thesis's larger "
+            "sine errors are therefore not reproduced; what the emulator shows is each named source's share "
+            "by a rerun without it.",
+        ]
+    if {"lin_defl", "lin_defl_improved", "lin_defl_norunout", "lin_defl_improved_norunout"} <= set(results[min(results)]):
+        c_old = m(lambda R: _e(R["lin_defl"], "daq_captured_n") / _e(R["lin_defl"], "true_peak_n"), "lin_defl")
+        c_new = m(lambda R: _e(R["lin_defl_improved"], "daq_captured_n") / _e(R["lin_defl_improved"], "true_peak_n"),
+                  "lin_defl_improved")
+        out += [
+            f"* **Old vs improved capture.** The old capture (free-running 10 ms reset) reads {100 * c_old:.0f} % "
+            f"of the true per-revolution peak, the improved one (maximum over one revolution) {100 * c_new:.0f} %. "
+            f"Compensated errors: {err('lin_defl'):.1f} (old) and {err('lin_defl_improved'):.1f} µm (improved); with "
+            f"equal flutes {err('lin_defl_norunout'):.1f} and {err('lin_defl_improved_norunout'):.1f} µm. Under "
+            "runout the groove is left by the flute with the smaller force while both captures chase the larger "
+            "peak, so reading the peak more faithfully does not by itself cut a better groove; Fig. 47's "
+            "improvement is judged in the rows above on the mean and the seeds.",
+        ]
+    if {"lin_none", "lin_none_heavy"} <= set(results[min(results)]):
+        def c(run: str, key: str) -> float:
+            return m(lambda R: float(R[run]["extra"]["correlation"][key]), run)
+        f_mean = ex("lin_none", "true_mean_n")
+        hold_v = f_mean / (mp.f("axis.z.mass_kg") * mp.f("axis.z.gain_m_per_s2_per_v"))
+        out += [
+            "* **Tables 4/5: integral term and servo voltage.** The z servo holds the slide against the mean "
+            f"cutting force ({f_mean:.2f} N at the deepest tenth: {hold_v:.2f} V with the assumed "
+            f"{mp.f('axis.z.mass_kg'):g} kg slide and the identified plant), and the "
+            f"force grows with the depth, so the integral term and the servo voltage follow the profile "
+            f"(r = {c('lin_none', 'i_error'):.2f} and {c('lin_none', 'servo_voltage'):.2f}). With a slide the cutting "
+            f"force cannot move (100×) they fall to {c('lin_none_heavy', 'i_error'):.2f} and "
+            f"{c('lin_none_heavy', 'servo_voltage'):.2f}: that is the cause. The thesis's −0.29 and +0.05 say its z "
+            "drive did not carry the cutting load in the PMAC's integral term — a stiffer axis or a disturbance "
+            "larger than the load change; the text does not say which. The encoder row's sign is the axis "
+            "convention (z up here). The Butterworth-filtered force correlates "
+            f"{_more(abs(c('lin_none', 'filtered_force')), abs(c('lin_none', 'unfiltered_force')), 'more', 'less')} "
+            f"strongly than the raw one here ({c('lin_none', 'filtered_force'):.2f} vs {c('lin_none', 'unfiltered_force'):.2f}; "
+            "thesis −0.51 vs −0.48): sampled on the profile's 2 µm grid both are samples of the tooth-pass pulse "
+            "at an arbitrary phase, and the 1300 Hz filter spreads the pulse over more of the revolution.",
+        ]
+    if {"lin_defl", "lin_defl_tool2"} <= set(results[min(results)]):
+        single = sum(1 for s in results if "lin_defl_tool2" in results[s]
+                     and results[s]["lin_defl_tool2"]["extra"]["flutes_cutting"] < 2)
+        out += [
+            f"* **Tool 2.** The second tool is stiffer ({TOOL2_NORMAL_N_PER_M:,.0f} against "
+            f"{TABLE1_MEASURED_N_PER_M:,.0f} N/m, Fig. 6's mean) and has its own seeded runout phase: at "
+            f"{single} of {len(results)} seeds one of its flutes does not cut at 5 µm per tooth. Its compensated "
+            f"slot error is {err('lin_defl_tool2'):.1f} µm against tool 1's {err('lin_defl'):.1f} µm.",
+        ]
+    if "lin_none_20krpm" in results[min(results)]:
+        offs = flute_radial_offsets_um(2, mp.f("tool.runout_um"), mp.f("tool.runout_phase_deg"), 0.0,
+                                       mp.f("tool.tilt_deg"))
+        ft = ex("lin_none_20krpm", "feed_per_tooth_um")
+        f1 = ex("lin_none_20krpm", "flute_force_n", 1)
+        line = ex("lin_none_20krpm", "force_line_hz")
+        out += [
+            f"* **Doubling the spindle speed.** At 20,000 rpm the feed per tooth ({ft:.2f} µm) is "
+            f"{_more(ft, abs(offs[0] - offs[1]), 'larger', 'smaller')} than the runout step between the flutes "
+            f"({abs(offs[0] - offs[1]):.2f} µm along the feed), so flute 1 carries {f1:.2f} N and the strongest "
+            f"line of F_z is at {line:.0f} Hz. The row's target is the line the flutes that cut give, counted "
+            "from the pass log, not the flutes the tool has.",
+        ]
+    return [*out, ""]
 
 
 def main() -> int:
@@ -794,6 +958,7 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=REPO / "out" / "validation", help="run cache and default output")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--write-docs", action="store_true", help="write docs/validation.md and docs/img/ (else --out/doc)")
+    ap.add_argument("--cached-only", action="store_true", help="write the document from the cached runs, run nothing")
     args = ap.parse_args()
     if args.seeds < 1:
         ap.error(f"--seeds must be >= 1, got {args.seeds}")
@@ -803,7 +968,11 @@ def main() -> int:
         ap.error(f"unknown runs {unknown}; known: {', '.join(RUNS)}")
     seeds = list(range(args.first_seed, args.first_seed + args.seeds))
     t0 = time.perf_counter()
-    results = run_all(names, seeds, args.out, args.workers)
+    results = run_all(names, seeds, args.out, args.workers, cached_only=args.cached_only)
+    results = {s: r for s, r in results.items() if r}
+    if not results:
+        print("no runs to write a document from", file=sys.stderr)
+        return 1
     doc_dir = REPO / "docs" if args.write_docs else args.out / "doc"
     doc_dir.mkdir(parents=True, exist_ok=True)
     plots(results, args.out, doc_dir / "img")
