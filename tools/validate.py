@@ -943,8 +943,13 @@ def reading(results: Results) -> list[str]:
             "convention (z up here). The Butterworth-filtered force correlates "
             f"{_more(abs(c('lin_none', 'filtered_force')), abs(c('lin_none', 'unfiltered_force')), 'more', 'less')} "
             f"strongly than the raw one here ({c('lin_none', 'filtered_force'):.2f} vs {c('lin_none', 'unfiltered_force'):.2f}; "
-            "thesis −0.51 vs −0.48): sampled on the profile's 2 µm grid both are samples of the tooth-pass pulse "
-            "at an arbitrary phase, and the 1300 Hz filter spreads the pulse over more of the revolution.",
+            "thesis −0.51 vs −0.48). Both are the tooth-pass pulse train read at the profile's grid points "
+            f"(2 µm = {2e-3 / (100.0 / 60.0) * 1e3:.2f} ms apart against a {60e3 / 20_000:.1f} ms tooth period), "
+            f"where the raw force spreads {ex('lin_none', 'raw_grid_std_n'):.2f} N and the filtered one "
+            f"{ex('lin_none', 'butter_grid_std_n'):.2f} N, while their per-revolution means correlate alike "
+            f"({ex('lin_none', 'raw_rev_mean_r'):.3f} and {ex('lin_none', 'butter_rev_mean_r'):.3f}): the order of the "
+            "two rows is set by which part of each pulse the grid lands on (the filter's delay and ringing "
+            "move it), not by the filtering of the trend, so it says nothing about either rig.",
         ]
     if {"lin_defl", "lin_defl_tool2"} <= set(results[min(results)]):
         single = sum(1 for s in results if "lin_defl_tool2" in results[s]
