@@ -291,7 +291,7 @@ def test_params_are_documented() -> None:
     for p in Machine.PARAMS:
         assert p.key == p.key.lower() and "." in p.key
         assert p.doc and p.source, p.key
-        assert p.unit or isinstance(p.default, str) or p.key in ("machine.seed", "machine.oversample",
+        assert p.unit or isinstance(p.default, str) or p.key in ("machine.seed", "machine.oversample", "machine.tool_instance",
                                                                   "machine.log_decimation", "tool.flutes",
                                                                   "workpiece.form_components",
                                                                   "process.rake_friction",
