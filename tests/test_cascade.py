@@ -101,8 +101,9 @@ def test_milling_ramp_lag_is_v_over_kpp_plus_the_pmac_derivative_term() -> None:
 
 def test_paper_findings_qualitatively(paper_runs: dict[str, dict[str, Any]]) -> None:
     m, f = paper_runs["milling"]["summary"], paper_runs["forming"]["summary"]
-    # milling tuning: smaller positioning error, larger velocity oscillation (Fig. 9, Fig. 10)
-    assert f["max_following_error_um"] > 3 * m["max_following_error_um"]
+    # milling tuning: smaller positioning error, larger velocity oscillation (Fig. 9, Fig. 10); how much
+    # smaller is its mechanism's (the K_PP-ratio lag plus the load's push-back): test_cascade_ratio.py
+    assert f["max_following_error_um"] > m["max_following_error_um"]
     assert m["velocity_oscillation_mm_per_min"] > 2 * f["velocity_oscillation_mm_per_min"]
     # no overshoot beyond a few encoder counts (0.73 µm) and settled, with either tuning
     assert m["overshoot_um"] < 5.0 and f["overshoot_um"] < 0.01 * f["max_following_error_um"]
