@@ -919,11 +919,16 @@ def reading(results: Results) -> list[str]:
         out += [
             f"* **Old vs improved capture.** The old capture (free-running 10 ms reset) reads {100 * c_old:.0f} % "
             f"of the true per-revolution peak, the improved one (maximum over one revolution) {100 * c_new:.0f} %. "
-            f"Compensated errors: {err('lin_defl'):.1f} (old) and {err('lin_defl_improved'):.1f} µm (improved); with "
-            f"equal flutes {err('lin_defl_norunout'):.1f} and {err('lin_defl_improved_norunout'):.1f} µm. Under "
-            "runout the groove is left by the flute with the smaller force while both captures chase the larger "
-            "peak, so reading the peak more faithfully does not by itself cut a better groove; Fig. 47's "
-            "improvement is judged in the rows above on the mean and the seeds.",
+            f"Compensated errors: {err('lin_defl'):.1f} (old) and {err('lin_defl_improved'):.1f} µm (improved), the "
+            f"largest {ex('lin_defl', 'x_max_error_mm'):.1f} and {ex('lin_defl_improved', 'x_max_error_mm'):.1f} mm "
+            f"into the groove; at its end {ex('lin_defl', 'end_error_um'):+.1f} and "
+            f"{ex('lin_defl_improved', 'end_error_um'):+.1f} µm (+ = material left). Under runout the groove is "
+            "left by the flute with the smaller force while both captures chase the larger peak, and the feed "
+            f"force's lift grows with the depth ({100 * ex('lin_defl', 'feed_force_lift'):.0f} % at the deep end of "
+            "the compensated groove): the improved capture over-compensates the shallow part, the old one's "
+            "low reading under-compensates the deep end, and the two errors trade places rather than shrink. "
+            f"With equal flutes: {err('lin_defl_norunout'):.1f} (old) and {err('lin_defl_improved_norunout'):.1f} µm "
+            "(improved).",
         ]
     if {"lin_none", "lin_none_heavy"} <= set(results[min(results)]):
         def c(run: str, key: str) -> float:
