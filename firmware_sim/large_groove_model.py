@@ -34,6 +34,8 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_sim.cutting import (
+    TABLE1_AXIAL_N_PER_M,
+    TABLE1_RADIAL_N_PER_M,
     Material,
     chip_share,
     clayton_forces_n,
@@ -45,14 +47,9 @@ from firmware_sim.cutting import (
 
 ArrayF = npt.NDArray[np.float64]
 
-#: Table 1 (Hood 2003): the 0.8 mm × 4 mm tool's axial and radial stiffness (N/m).
-TABLE1_AXIAL_N_PER_M = 1_421_000.0
-TABLE1_RADIAL_N_PER_M = 98_930.0
+#: Table 1's tool: 0.8 mm × 4 mm (its stiffnesses: firmware_sim.cutting).
 TABLE1_DIAMETER_MM = 0.8
 TABLE1_LENGTH_MM = 4.0
-#: Table 1 measured normal stiffness at 25° (tool 1) and the Fig. 6 trend line (N/m).
-TABLE1_MEASURED_N_PER_M = 455_120.0
-FIG6_TREND_N_PER_M = 485_800.0
 
 
 def cos_normal_angle(tilt_deg: float, gamma_rad: npt.ArrayLike) -> ArrayF:
@@ -299,21 +296,20 @@ def flutes_at(flutes: int, runout_um: float, phase_deg: float, flute_offset_um: 
 
 def rough_cross_section_um(section: CrossSection, *, radius_um: float, depth_um: float, axis_z_um: float,
                            compliance_um_per_n: float, flutes: Flutes, feed_per_tooth_um: float,
-                           thrust: Thrust, bottom_at_peak: bool = True) -> tuple[CrossSection, ArrayF]:
+                           thrust: Thrust) -> tuple[CrossSection, ArrayF]:
     """Steady-state section a rough pass at constant depth leaves (quasi-static: no servo error).
 
     Each flute j cuts ``d_j = depth + reach_j − c·F_j`` (solved exactly), its ball centre
     sits ``c·F_j`` higher than programmed and its radius is ``R + reach_j``; the section is
-    the envelope of those circles (the Δx = 0 slice of the sphere is the largest); with
-    ``bottom_at_peak`` only the flute of the peak force cuts the surface (machine.py's
-    ``process.bottom_flute = peak``). Returns (the section, the flute thrusts in N).
+    the envelope of those circles (the Δx = 0 slice of the sphere is the largest): every
+    flute that cuts leaves its reach. Returns (the section, the flute thrusts in N).
     """
     chips = flutes.chips_um(feed_per_tooth_um)
     d_nom = np.full(chips.shape, depth_um) + flutes.reach_um
     _, f = solve_coupled_depth_um(d_nom, chips, compliance_um_per_n, thrust)
     out = section.copy()
     for j in range(chips.size):
-        if chips[j] < 0 or (bottom_at_peak and j != int(np.argmax(f))):
+        if chips[j] < 0:
             continue
         zc = -depth_um + radius_um + compliance_um_per_n * float(f[j]) - axis_z_um  # centre relative to the axis
         out.stamp(abs(zc), 0.0 if zc <= 0 else math.pi, radius_um + float(flutes.reach_um[j]))

@@ -55,6 +55,7 @@ class Compensation(enum.Enum):
     DEPTH = "depth"
     DEFLECTION = "deflection"
     PMAC_ONLY = "pmac-only"
+    DEPTH_PMAC = "depth-pmac"  # the predicted-depth law on the PMAC alone (§5.2.1)
 
 
 class Tuning(enum.Enum):

@@ -1,6 +1,6 @@
 """The thesis's grooves (Hood 2003, §5.2–5.3): the linear slot and the two modified sines.
 
-``hilbridge run linear-groove|sine-groove-1|sine-groove-2 --compensation none|depth|deflection|pmac-only``.
+``hilbridge run linear-groove|sine-groove-1|sine-groove-2 --compensation none|depth|deflection|pmac-only|depth-pmac``.
 The summary's keys are those of :func:`bridge.analysis.groove.summarize` (docs/validation.md);
 its figures are the thesis's: the profile along x (Fig. 24/26/29/32), the profile error
 (Fig. 25/28/31/34), the DAQ's force chain (Fig. 27/38 over the run, Fig. 15/41 in detail) and the
