@@ -2,13 +2,9 @@
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 from protocols.errors import HilbridgeError
-
-if TYPE_CHECKING:
-    pass
-
 
 RUN_FORMAT = "hilbridge.run.v1"
 #: What a run recording's log_time counts from (RunRecorder time_origin, hilbridge run --time-origin):

@@ -66,7 +66,7 @@ import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, TYPE_CHECKING, Any
+from typing import IO, Any
 
 import can
 import numpy as np
@@ -107,16 +107,12 @@ from bridge.recording.mcap_io import (
     McapRecorder,
 )
 from bridge.rig.config import Rig
-from bridge.runtime.results import json_text
+from bridge.runtime.results import RunOutput, json_text
 from protocols.busload import frame_time_s
 from protocols.decode import FrameDecoder
 from protocols.errors import FrameError
 from protocols.frames import StreamCodec
 from protocols.wires import EventFrame, Harness, StreamWire
-
-if TYPE_CHECKING:
-    pass
-
 
 _B = {True: "true", False: "false"}
 #: Longest wall time a frame waits in RunRecorder before it goes to a live view's writer.
@@ -451,7 +447,7 @@ class RunRecorder:
             raise RecordingError(f"{self.path}: recording failed: {error}")
 
     # -- ending -----------------------------------------------------------------------------
-    def finish(self, run: Any, summary: Mapping[str, Any] | None) -> None:
+    def finish(self, run: RunOutput, summary: Mapping[str, Any] | None) -> None:
         """Write the rest: notes, every node's logs, statistics, summary; close the file.
 
         ``run`` is the :class:`bridge.runtime.results.RunOutput`. Warns (RuntimeWarning) if fewer frames

@@ -10,10 +10,12 @@ from typing import Any
 
 import numpy as np
 
+from bridge.rig.config import Rig
 from bridge.rig.hardware import Hardware, Role, load_hardware
 from bridge.runtime.node import NodeRuntime
 from bridge.runtime.os_rt import process_age_s
 from bridge.runtime.results import EXIT_FAULT, json_text
+from bridge.transports.busmap import BusMap
 from firmware_sim.base import ParamError
 
 
@@ -37,7 +39,7 @@ def _fail(msg: str) -> int:
     return 2
 
 
-def _busmap_of(args: argparse.Namespace, rig: Any, device: str) -> Any:
+def _busmap_of(args: argparse.Namespace, rig: Rig, device: str) -> BusMap:
     from bridge.transports.busmap import map_from_args
 
     if "interface" not in args:
@@ -50,7 +52,7 @@ def _busmap_of(args: argparse.Namespace, rig: Any, device: str) -> Any:
     return map_from_args(rig.harness, args.interface, getattr(args, "channel", None), args.bus, kwargs)
 
 
-def _open_node_buses(args: argparse.Namespace, rig: Any, hardware: Hardware, device: str,
+def _open_node_buses(args: argparse.Namespace, rig: Rig, hardware: Hardware, device: str,
                      names: list[str] | None = None) -> dict[str, Any]:
     """Open the logical buses ``names`` (default: all of ``device``'s) on its [hardware] interfaces or the run's bus."""
     from bridge.transports.reconnect import open_buses
@@ -100,7 +102,7 @@ def _rt_setup(args: argparse.Namespace, devices: list[str]) -> Any:
     return apply_rt_setup(priority, cpus, lock_memory=not ordinary, required=args.rt_priority is not None)
 
 
-def run_realtime_node(args: argparse.Namespace, rig: Any, hardware: Hardware | None = None) -> int:
+def run_realtime_node(args: argparse.Namespace, rig: Rig, hardware: Hardware | None = None) -> int:
     """``hilbridge node DEVICE[,DEVICE…] --realtime``: the loop, its outputs and its report.
 
     One device: its own loop on its buses. Several: co-located in this process on in-process
