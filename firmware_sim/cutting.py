@@ -38,6 +38,8 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from firmware_sim.base import ArrayF
+
 #: Fig. 2 quadratic fit d = A·F² + B·F (d in µm, F in N).
 FIG2_A_UM_PER_N2 = 0.7783
 FIG2_B_UM_PER_N = 1.2398
@@ -51,7 +53,6 @@ FIG6_TREND_N_PER_M = 485_800.0
 #: The second tool of §5.4 / §5.7.1: its normal stiffness makes Fig. 6's mean (N/m).
 TOOL2_NORMAL_N_PER_M = 2.0 * FIG6_TREND_N_PER_M - TABLE1_MEASURED_N_PER_M
 
-ArrayF = npt.NDArray[np.float64]
 
 
 def normal_stiffness_n_per_m(k_a: float, k_r: float, tilt_deg: float) -> float:

@@ -41,6 +41,7 @@ import numpy.typing as npt
 
 from firmware_sim import kernels
 from firmware_sim.base import (
+    ArrayF,
     Device,
     DeviceState,
     Inputs,
@@ -68,8 +69,6 @@ from firmware_sim.dsp import (
 )
 from protocols.frames import Command, Conditions, Control, Event, Mode
 from protocols.wires import WireKind
-
-ArrayF = npt.NDArray[np.float64]
 
 #: Highest Butterworth cut-off used, as a fraction of the sample rate (0.9 × Nyquist):
 #: a cut-off above it (e.g. the 10 kHz default when the DAQ runs at 752 Hz) is clamped.

@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 import numpy.typing as npt
 
-ArrayF = npt.NDArray[np.float64]
+from firmware_sim.base import ArrayF
 
 __all__ = ["cache_dir", "memoised"]
 

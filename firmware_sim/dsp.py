@@ -34,10 +34,9 @@ import numpy as np
 import numpy.typing as npt
 from numpy.lib.stride_tricks import sliding_window_view
 
+from firmware_sim.base import ArrayF
 from firmware_sim.design_cache import memoised
 from protocols.converter import Converter16
-
-ArrayF = npt.NDArray[np.float64]
 
 __all__ = [
     "AdcDac16",

@@ -52,7 +52,8 @@ from typing import Any, TypeVar
 import numpy as np
 import numpy.typing as npt
 
-ArrayF = npt.NDArray[np.float64]
+from firmware_sim.base import ArrayF
+
 ArrayI = npt.NDArray[np.int64]
 F = TypeVar("F", bound=Callable[..., Any])
 

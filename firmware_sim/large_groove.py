@@ -41,6 +41,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_sim.base import (
+    ArrayF,
     Device,
     DeviceState,
     Inputs,
@@ -81,8 +82,6 @@ from firmware_sim.motion import (
 from firmware_sim.plant import zoh_terms
 from protocols.frames import Command, Conditions, Control, Event
 from protocols.wires import Harness
-
-ArrayF = npt.NDArray[np.float64]
 
 TOOLS = ("3.0mm", "0.8mm")
 #: Finish pass: each tooth pass stamps the ball within ±STAMP_HALF_DEG of its centre angle;

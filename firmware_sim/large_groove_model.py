@@ -33,6 +33,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from firmware_sim.base import ArrayF
 from firmware_sim.cutting import (
     TABLE1_AXIAL_N_PER_M,
     TABLE1_RADIAL_N_PER_M,
@@ -44,8 +45,6 @@ from firmware_sim.cutting import (
     flute_radial_offsets_um,
     force_n_from_depth,
 )
-
-ArrayF = npt.NDArray[np.float64]
 
 #: Table 1's tool: 0.8 mm × 4 mm (its stiffnesses: firmware_sim.cutting).
 TABLE1_DIAMETER_MM = 0.8

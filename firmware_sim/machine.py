@@ -53,6 +53,7 @@ import numpy.typing as npt
 
 from firmware_sim import kernels
 from firmware_sim.base import (
+    ArrayF,
     Device,
     DeviceState,
     Inputs,
@@ -85,7 +86,6 @@ from firmware_sim.plant import zoh_terms
 from protocols.frames import Command, Conditions, Control, Event
 from protocols.wires import Harness, WireKind
 
-ArrayF = npt.NDArray[np.float64]
 Plan = tuple[tuple[int, ...], tuple[int, ...], tuple[float, ...]]
 #: A hold interval: (start ns, x m, v m/s, a m/s², servo V, coupling plan, flute chips µm).
 Segment = tuple[int, ArrayF, ArrayF, ArrayF, ArrayF, Plan, tuple[float, ...]]

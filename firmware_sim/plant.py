@@ -35,9 +35,9 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
+from firmware_sim.base import ArrayF
 from protocols.wires import Harness
 
-ArrayF = npt.NDArray[np.float64]
 ArrayC = npt.NDArray[np.complex128]
 
 #: Below this value of p·h the series form of E2 is used (relative error < 1e-13).

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-ArrayF = npt.NDArray[np.float64]
+from firmware_sim.base import ArrayF
 
 
 @dataclass(frozen=True)

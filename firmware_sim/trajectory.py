@@ -33,9 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import numpy.typing as npt
 
+from firmware_sim.base import ArrayF
 from protocols.errors import HilbridgeError
-
-ArrayF = npt.NDArray[np.float64]
 
 __all__ = [
     "Arc",
