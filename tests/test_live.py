@@ -50,7 +50,7 @@ def live_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
 
     summary = run_experiment("linear-groove", compensation="deflection", transport=Transport.VIRTUAL,
                              duration_s=DURATION_S, seed=3, record=path, live_port=0, on_live=connect,
-                             show_progress=False)
+                             show_progress=False).summary
     (client,) = clients
     client.close()
     assert not client.errors, client.errors

@@ -117,8 +117,6 @@ def run_experiment(
         stop_signals = terminate_as_interrupt()  # SIGTERM unwinds like Ctrl-C: the file gets closed
         if recorder.live_url is not None and on_live is not None:
             on_live(recorder.live_url)
-        if recorder.live_url is not None and on_live is not None:
-            on_live(recorder.live_url)
     with stop_signals:
         try:
             out = run_rig(rig, _transport(transport), progress=bar.update_to if bar else None,
