@@ -14,9 +14,10 @@ holds everything needed to look at a run again without rerunning it:
 ``/notes``                     the node runtimes' notes (program steps, mode changes,
                                faults received, inputs ended), schema ``foxglove.Log``
                                (Foxglove's Log panel), at their virtual time
-metadata ``run``               experiment, seed, software version, format
+metadata ``run``               experiment, seed, software version, format, time origin
 metadata ``rig``               every rig parameter (``key: value`` as text)
-metadata ``result``            written at the end: status, frames recorded / sent, summary
+metadata ``result``            written at the end: status, frames recorded / sent, unknown
+                               and undecodable frames, late messages, summary
 attachment ``rig.toml``        :meth:`bridge.rig.config.Rig.to_toml` (typed, exact)
 attachment ``logs/<node>.npz.zst``  the node's logged arrays: an ``.npz`` (``np.load``)
                                compressed with zstd; read back bit-identical
@@ -29,6 +30,12 @@ Virtual time stamps (integer ns): a stream frame whose first sample has full ind
 and ``k`` samples left its producer with its last sample, at ``(n + k − 1)·T`` (T the
 wire's sample period); an event frame at its ``time_us`` field · 1000. The 16-bit index
 field is unwrapped per wire against the index expected next (streams start at index 0).
+An MCAP ``log_time`` is that virtual time plus the time origin (``time_origin``: the wall
+clock when the recording started, by default, or 0); metadata ``run`` has ``time_origin``
+and ``time_origin_ns``. Messages are written in log-time order (:class:`_RunMcap` holds them
+for ``reorder_s`` of virtual time), the nodes' notes last, in order on their channel.
+``live_port``: the same messages go to Foxglove clients as they are written
+(:mod:`bridge.recording.live`), with or without a file.
 
 Signal blocks: the frames whose first sample's time falls in ``[j·block, (j+1)·block)`` go
 in one message
