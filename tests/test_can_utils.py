@@ -87,12 +87,12 @@ def _wait_until_listening(path: Path, proc: subprocess.Popen[bytes]) -> None:
 
 
 def _inject_when_running(done: threading.Event, errors: list[str]) -> None:
-    """On the first force frame (the nodes are past their boot barrier) cansend every foreign frame."""
+    """On the first force frame (the nodes are past their boot barrier) cansend every foreign frame.
+    No deadline of its own: the run's end (``done``) bounds the wait, however slow the VM is."""
     force_id = HARNESS.wire("force").can_id
     try:
         with can.Bus(interface="socketcan", channel=CHANNEL, fd=True) as bus:
-            deadline = time.monotonic() + WAIT_S
-            while not done.is_set() and time.monotonic() < deadline:
+            while not done.is_set():
                 msg = bus.recv(0.5)
                 if msg is not None and msg.arbitration_id == force_id:
                     break
