@@ -15,7 +15,7 @@ other through the same hub while these attack it, each reconnecting whenever the
 * ``--idle`` connections that never open a channel (the hub closes them after its idle
   timeout, or to make room when full; they come back).
 
-Checked: every rig run's profile and logs hashes equal the reference; the hub's resident
+Checked: every rig run exits 0 and its profile and logs hashes equal the reference; the hub's resident
 memory (VmRSS, sampled every second) stays bounded — its peak in the last third of the soak is
 no higher than in the first third plus a margin (no growth); its log has no traceback. Reported:
 runs, hashes, RSS start/peak/end and per third, the hub's CPU seconds, how often each attacker
@@ -183,18 +183,20 @@ def idle_connections(port: int, n: int, stop: threading.Event, tally: Attack) ->
         s.close()
 
 
-def rig_run(port: int, duration_s: float, workdir: Path, index: int) -> dict[str, Any]:
+def rig_run(port: int, duration_s: float, input_timeout_s: float, workdir: Path,
+            index: int) -> dict[str, Any]:
     summary = workdir / f"run{index}.json"
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "bridge.cli", "run", "linear-groove", "--transport", "hub",
          "--hub", f"{HOST}:{port}", "--duration", str(duration_s), "--quiet",
-         "--summary", str(summary)],
+         "--set", f"run.input_timeout_s={input_timeout_s:g}", "--summary", str(summary)],
         capture_output=True, text=True, cwd=REPO,
         env={k: v for k, v in os.environ.items() if k != "HILBRIDGE_HUB_TOKEN"},
     )
     out: dict[str, Any] = {"index": index, "exit": proc.returncode,
-                           "wall_s": round(time.perf_counter() - t0, 1)}
+                           "wall_s": round(time.perf_counter() - t0, 1),
+                           "load_avg_1min": round(os.getloadavg()[0], 1)}
     if proc.returncode == 0:
         s = json.loads(summary.read_text())
         out.update(profile=s["profile_sha256"], logs=s["logs_sha256"])
@@ -209,6 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rig-duration", type=float, default=0.2, metavar="S", help="simulated seconds per rig run")
     p.add_argument("--idle", type=int, default=500, help="idle connections")
     p.add_argument("--flood-rate", type=float, default=20_000, help="lines per second from the flood client")
+    p.add_argument("--input-timeout", type=float, default=120.0, metavar="S",
+                   help="run.input_timeout_s of every rig run, clean or not (it also bounds the "
+                        "boot barrier: node processes start slowly on a loaded machine)")
     p.add_argument("--json", type=Path, help="write the results here")
     args = p.parse_args(argv)
 
@@ -228,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     samples: list[tuple[float, float]] = []
     try:
-        clean = rig_run(port, args.rig_duration, work, 0)
+        clean = rig_run(port, args.rig_duration, args.input_timeout, work, 0)
         if clean["exit"] != 0:
             print(clean.get("stderr", ""), file=sys.stderr)
             raise SystemExit("soak: the clean run failed")
@@ -259,9 +264,9 @@ def main(argv: list[str] | None = None) -> int:
 
         sampler = threading.Thread(target=sample, daemon=True)
         sampler.start()
-        runs = []
+        runs: list[dict[str, Any]] = []
         while time.monotonic() < t_end:
-            run = rig_run(port, args.rig_duration, work, len(runs) + 1)
+            run = rig_run(port, args.rig_duration, args.input_timeout, work, len(runs) + 1)
             run["t_s"] = round(time.monotonic() - t_start, 1)
             same = run.get("profile") == clean["profile"] and run.get("logs") == clean["logs"]
             run["identical"] = same
@@ -295,6 +300,8 @@ def main(argv: list[str] | None = None) -> int:
         "runs_identical": sum(r["identical"] for r in runs),
         "runs_failed": sum(r["exit"] != 0 for r in runs),
         "rig_wall_s_mean": round(sum(r["wall_s"] for r in runs) / max(1, len(runs)), 1),
+        "load_avg_1min_range": [min(r["load_avg_1min"] for r in runs),
+                                max(r["load_avg_1min"] for r in runs)] if runs else None,
         "hub_rss_mib": {"clean_run": round(rss_clean, 1),
                         "start": round(samples[0][1], 1) if samples else None,
                         "peak": round(max(r for _, r in samples), 1) if samples else None,

@@ -36,6 +36,7 @@ from protocols.socketcand import (
     REPLY_MARKER,
     BadCommand,
     command_tokens,
+    parse_id,
     split_messages,
 )
 from tests._hub_clients import RawClient
@@ -148,7 +149,7 @@ def predicted_frames(mutant: bytes) -> int:
             toks = command_tokens(piece)
             encode = FRAME_COMMANDS.get(toks[0])
             if encode is not None:
-                encode(toks, b"0.000000")
+                encode(toks, b"0.000000", parse_id)
                 n += 1
         except BadCommand:
             pass

@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import can
@@ -40,7 +41,7 @@ def bench() -> Iterator[Bench]:
 
 
 def _ids(bus: can.BusABC, count: int) -> list[int]:
-    got = []
+    got: list[int] = []
     for _ in range(count):
         msg = bus.recv(timeout=5)
         assert msg is not None, f"{bus.channel_info}: only {got} arrived"
@@ -50,6 +51,11 @@ def _ids(bus: can.BusABC, count: int) -> list[int]:
 
 
 # -- one bound for everything queued for a client -------------------------------------------
+
+
+def _dropped(peer: str, hub: HubServer) -> bool:
+    return any(d.peer == peer for d in hub.disconnects)
+
 
 
 def test_a_client_that_sends_echo_and_never_reads_is_dropped_and_logged_once(
@@ -69,7 +75,7 @@ def test_a_client_that_sends_echo_and_never_reads_is_dropped_and_logged_once(
                 except OSError:  # the hub cut the connection
                     break
                 sent += len(chunk)
-            assert bench.hub.wait_until(lambda h, a=address: any(d.peer == a for d in h.disconnects))
+            assert bench.hub.wait_until(partial(_dropped, address))
         (d,) = [d for d in bench.hub.disconnects if d.peer == address]
         assert "it stopped reading" in d.reason and "more than --queue-bytes 65536" in d.reason
         assert [r.levelname for r in caplog.records if address in r.getMessage()] == ["WARNING"]

@@ -26,6 +26,7 @@ from protocols.socketcand import (
     format_send,
     format_senderror,
     format_sendrtr,
+    parse_id,
     split_messages,
 )
 from protocols.wires import FD_LENGTHS
@@ -42,7 +43,7 @@ def _through_the_hub(command: bytes) -> Received:
     pieces, rest = split_messages(command)
     assert rest == b"" and len(pieces) == 1
     toks = command_tokens(pieces[0])
-    line = FRAME_COMMANDS[toks[0]](toks, TS)
+    line = FRAME_COMMANDS[toks[0]](toks, TS, parse_id)
     pieces, rest = split_messages(line)
     assert rest == b"" and len(pieces) == 1
     got = decode_line(pieces[0])
@@ -100,7 +101,7 @@ def test_any_bytes_give_tokens_or_bad_command_and_what_is_forwarded_decodes(piec
     if encode is None:
         return
     try:
-        line = encode(toks, TS)
+        line = encode(toks, TS, parse_id)
     except BadCommand:
         return
     assert line.count(b">") == 1 and line.endswith(b" >")
