@@ -118,3 +118,17 @@ def test_the_rig_parameter_and_its_default() -> None:
     p = RIG.params.decls["run.boot_timeout_s"]
     assert p.default == 60.0 and p.unit == "s"
     assert experiment_rig("linear-groove", values={"run.boot_timeout_s": "300"}).params.f("run.boot_timeout_s") == 300
+
+
+def test_the_first_frames_get_the_boot_allowance_then_the_input_timeout_applies() -> None:
+    """A producer's first step can take far longer than the rest (lazy imports, compiling its
+    kernels on a busy machine): until every input has its first sample the boot limit applies."""
+    clock = FakeClock()
+    frames = [(1.0, _heartbeat(n, b)) for n in ("machine", "pmac") for b in ("control", "sensor")]
+    rt, close = _daq(clock, frames, input_timeout_s=2.0, boot_timeout_s=30.0)
+    try:
+        with pytest.raises(InputTimeout, match=r"run\.input_timeout_s or run\.boot_timeout_s \(its first frames\)"):
+            rt.run()
+    finally:
+        close()
+    assert 30.0 < clock.t < 33.5  # not 2 s after the barrier: 30 s

@@ -165,6 +165,7 @@ class NodeRuntime(Inputs, Outputs):
         self.device = device
         self.boot_timeout_s = boot_timeout_s
         self.booted_s = booted_s
+        self._boot_limit_s = 0.0  # what the boot barrier allowed in the end (check_timeout's first frames)
         self.name = device.name
         self.harness = harness
         self.input_timeout_s = input_timeout_s
@@ -698,11 +699,24 @@ class NodeRuntime(Inputs, Outputs):
         return why
 
     def check_timeout(self) -> None:
-        if self.clock() - self._last_progress > self.input_timeout_s:
+        """Raise InputTimeout if nothing moved for the input timeout.
+
+        Until every input has its first sample, the wait is still the start of the run (a
+        producer's first step can cost seconds more than the others: lazy imports, compiling
+        its kernels on a busy machine), so the boot allowance applies as well: the longer of
+        ``run.input_timeout_s`` and the boot barrier's limit.
+        """
+        waited = self.clock() - self._last_progress
+        starting = any(s.n == 0 and s.end_ns is None for s in self.inputs.values())
+        limit = max(self.input_timeout_s, self._boot_limit_s) if starting else self.input_timeout_s
+        if waited > limit:
             _, why = self.horizon_ns()
+            setting = "run.input_timeout_s or run.boot_timeout_s (its first frames)" if starting else \
+                "run.input_timeout_s"
             raise InputTimeout(
-                f"node {self.name!r} waited {self.input_timeout_s:g} s at t = {self.t_done_ns / 1e9:.6f} s "
-                f"for {why}: is its producer running and on the same bus?"
+                f"node {self.name!r} waited {limit:g} s at t = {self.t_done_ns / 1e9:.6f} s "
+                f"for {why}: is its producer running and on the same bus? If it is only slow (a busy "
+                f"machine), raise {setting}"
             )
 
     def _link_named(self, bus_name: str | None) -> BusLink:
@@ -759,6 +773,7 @@ class NodeRuntime(Inputs, Outputs):
                             heard.setdefault((src, name), self.clock() - start)
                     self.receive(msg, link)
                     msg = link.bus.recv(0.0)
+        self._boot_limit_s = max(base, BOOT_SCALE * self.booted_s, BOOT_SCALE * max(heard.values(), default=0.0))
         # One more announcement so peers still in their barrier hear us on every bus.
         for e in announce:
             self.send(e.name, Heartbeat(NodeState.READY, 0, 0, 0))
