@@ -11,6 +11,17 @@ through :class:`Outputs`:
 * ``outputs.emit(wire, values)`` appends consecutive samples of an output wire at the
   wire's own rate, first sample at t = 0.
 
+A device reads its inputs at instants no earlier than :data:`INPUT_LOOKBACK_NS` before the
+``t_end_ns`` of its previous ``advance``: the runtime drops older samples, so that its
+memory does not grow with the run (a read of a dropped sample is an error, never a stale
+value).
+
+A device's logs (what the analysis reads after the run) go through its :class:`LogBook`
+(``self.logbook``): one :class:`LogTable` per time axis, appended block by block while the
+device runs and handed to a :class:`LogStore` in bounded chunks. The default store keeps
+them in memory; the runtime gives every device a store on disk (``bridge.runtime.logstore``),
+so the device's memory does not grow with the run either.
+
 Time is integer nanoseconds. ``advance(t_end_ns, …)`` runs every own tick with
 time < ``t_end_ns``; afterwards every output wire must hold all samples with time
 < ``t_end_ns``. The runtime only calls it with a ``t_end_ns`` up to which all inputs
@@ -23,9 +34,9 @@ import difflib
 import enum
 import math
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -38,6 +49,9 @@ from protocols.wires import Harness, WireKind
 ArrayF = npt.NDArray[np.float64]
 
 ParamValue = float | int | str | bool
+
+#: How far before the ``t_end_ns`` of its previous ``advance`` a device may still read an input.
+INPUT_LOOKBACK_NS = 1_000_000_000
 
 
 @dataclass(frozen=True)
@@ -303,6 +317,8 @@ class Device(ABC):
         self.params = params
         self.harness = harness
         self.state = DeviceState.READY
+        #: the device's logs (tables declared in :meth:`reset`; the runtime attaches a store)
+        self.logbook = LogBook()
         self.reset()
 
     @abstractmethod
@@ -321,6 +337,187 @@ class Device(ABC):
         """True once the device has nothing more to do (the PMAC's program ended, a stop took effect)."""
         return self.state in (DeviceState.DONE, DeviceState.FAULT)
 
-    def logs(self) -> dict[str, npt.NDArray[np.float64]]:
-        """Logged arrays for analysis (name -> array); each includes its own time axis ``*_t_s``."""
+    def logs(self) -> Mapping[str, npt.NDArray[np.float64]]:
+        """Logged arrays for analysis (name -> array); each includes its own time axis ``*_t_s``.
+
+        Devices with logs return ``self.logbook.result(static)``: every table's columns
+        (from the store: in memory, or read from disk on access) and the ``static`` arrays.
+        """
         return {}
+
+
+# --- logs -------------------------------------------------------------------------------------
+
+#: A table's pending blocks are handed to the store once they hold about this many bytes …
+LOG_CHUNK_BYTES = 1 << 20
+#: … or this many blocks (each pending block also costs ~100 B of Python objects per field).
+LOG_CHUNK_BLOCKS = 2048
+#: What one pending row of a table of Python floats costs, per field (a float object and
+#: its tuple slot); tables of arrays count 8 bytes per element.
+_ROW_FIELD_BYTES = 40
+
+Columns = dict[str, npt.NDArray[Any]]
+#: One field of a :class:`LogTable`: None for one scalar per appended block, else the
+#: trailing shape of a per-row array (``()`` for one value per row, ``(3,)`` for three).
+FieldShape = tuple[int, ...] | None
+
+
+class LogStore(ABC):
+    """Where a device's log tables go, chunk by chunk, and where its logs are read back from.
+
+    Each chunk holds every column of one table for consecutive rows; the logs of the device
+    are the chunks of each table concatenated in order (column names are unique across
+    the device's tables), plus static arrays given at the end.
+    """
+
+    @abstractmethod
+    def append(self, table: str, columns: Mapping[str, npt.NDArray[Any]]) -> None:
+        """Append a chunk (every column the same number of rows) to ``table``."""
+
+    @abstractmethod
+    def clear(self, table: str) -> None:
+        """Forget every chunk of ``table`` (the device was reset)."""
+
+    @abstractmethod
+    def result(self, static: Mapping[str, npt.NDArray[Any]]) -> Mapping[str, npt.NDArray[Any]]:
+        """The device's logs so far: every table's columns, then ``static`` (name -> array)."""
+
+
+class MemoryLogStore(LogStore):
+    """Chunks kept in memory (a device used on its own, as in the unit tests)."""
+
+    def __init__(self) -> None:
+        self.chunks: dict[str, list[Mapping[str, npt.NDArray[Any]]]] = {}
+
+    def append(self, table: str, columns: Mapping[str, npt.NDArray[Any]]) -> None:
+        self.chunks.setdefault(table, []).append(columns)
+
+    def clear(self, table: str) -> None:
+        self.chunks.pop(table, None)
+
+    def result(self, static: Mapping[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+        out: dict[str, npt.NDArray[Any]] = {}
+        for chunks in self.chunks.values():
+            for key in chunks[0]:
+                out[key] = np.concatenate([c[key] for c in chunks])
+        out.update(static)
+        return out
+
+
+class DiscardLogStore(LogStore):
+    """Chunks dropped at once: a node whose logs nobody keeps (``hilbridge node`` without ``--out``)."""
+
+    def append(self, table: str, columns: Mapping[str, npt.NDArray[Any]]) -> None:
+        pass
+
+    def clear(self, table: str) -> None:
+        pass
+
+    def result(self, static: Mapping[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+        return {}
+
+
+class LogTable:
+    """One time axis of a device's log: blocks appended as the device runs, kept in chunks.
+
+    ``fields`` name what each :meth:`append` gives, in order, with their :data:`FieldShape`:
+    a per-row array (rows along axis 0; the first per-row field sets the block's row
+    count, and it must not be None) or one scalar per block; a per-row field may be None
+    in every block (it is then an empty array). A table of scalars only is a table of
+    rows (one row per :meth:`append`).
+
+    Once the pending blocks hold about :data:`LOG_CHUNK_BYTES` (or :data:`LOG_CHUNK_BLOCKS`
+    blocks), they are concatenated field by field (scalars into one array per field) and
+    ``derive`` turns those raw columns into the logged columns, which go to the store.
+    ``derive`` must work chunk by chunk: row i of its output may depend only on row i of
+    its input and on the device's state at that moment (then chunking cannot change a
+    logged value), and it must accept zero rows (the table's empty columns).
+    """
+
+    def __init__(self, book: LogBook, name: str, fields: Mapping[str, FieldShape],
+                 derive: Callable[[Columns], Columns] | None = None) -> None:
+        self.book = book
+        self.name = name
+        self.fields = dict(fields)
+        self.derive = derive if derive is not None else dict
+        self._pending: list[tuple[Any, ...]] = []
+        self._rows = 0
+        self.rows_stored = 0
+        self.chunks_stored = 0
+        per_row = [i for i, shape in enumerate(self.fields.values()) if shape is not None]
+        self._row_field = per_row[0] if per_row else None
+        if self._row_field is None:
+            row_bytes = _ROW_FIELD_BYTES * len(self.fields)
+        else:
+            row_bytes = sum(8 * math.prod(shape) for shape in self.fields.values() if shape is not None)
+        self.chunk_rows = max(1, LOG_CHUNK_BYTES // max(1, row_bytes))
+
+    def append(self, *block: Any) -> None:
+        """Append one block: one value per field, in the order of ``fields``."""
+        self._pending.append(block)
+        self._rows += 1 if self._row_field is None else len(block[self._row_field])
+        if self._rows >= self.chunk_rows or len(self._pending) >= LOG_CHUNK_BLOCKS:
+            self.flush()
+
+    def flush(self) -> None:
+        """Hand the pending blocks to the store now (at the end of the run, or before a reset)."""
+        if not self._pending:
+            return
+        cols = self.derive(self._raw(self._pending))
+        self._pending = []
+        self._rows = 0
+        self.book.store.append(self.name, cols)
+        self.rows_stored += len(next(iter(cols.values()))) if cols else 0
+        self.chunks_stored += 1
+
+    def empty_columns(self) -> Columns:
+        """The table's columns with zero rows (what ``derive`` makes of no blocks)."""
+        return self.derive(self._raw([]))
+
+    def _raw(self, blocks: list[tuple[Any, ...]]) -> Columns:
+        if self._row_field is None:
+            rows = np.array(blocks, dtype=np.float64).reshape(-1, len(self.fields))
+            return {name: rows[:, i] for i, name in enumerate(self.fields)}
+        out: Columns = {}
+        for i, (name, shape) in enumerate(self.fields.items()):
+            if shape is None:
+                out[name] = np.array([b[i] for b in blocks])
+            else:
+                parts = [b[i] for b in blocks if b[i] is not None]
+                out[name] = (parts[0] if len(parts) == 1 else np.concatenate(parts)) if parts else np.zeros((0, *shape))
+        return out
+
+
+class LogBook:
+    """A device's log tables and the store they go to (module docstring)."""
+
+    def __init__(self) -> None:
+        self.store: LogStore = MemoryLogStore()
+        self.tables: dict[str, LogTable] = {}
+
+    def table(self, name: str, fields: Mapping[str, FieldShape],
+              derive: Callable[[Columns], Columns] | None = None) -> LogTable:
+        """Declare table ``name`` (in :meth:`Device.reset`; a table declared again starts empty)."""
+        if name in self.tables:
+            self.store.clear(name)
+        t = LogTable(self, name, fields, derive)
+        self.tables[name] = t
+        return t
+
+    def attach(self, store: LogStore) -> None:
+        """Send every chunk from now on to ``store`` (the runtime's, before the run); chunks
+        already kept in memory move there."""
+        old, self.store = self.store, store
+        if isinstance(old, MemoryLogStore):
+            for name, chunks in old.chunks.items():
+                for chunk in chunks:
+                    store.append(name, chunk)
+
+    def result(self, static: Mapping[str, npt.NDArray[Any]] | None = None) -> Mapping[str, npt.NDArray[Any]]:
+        """Flush every table and return the logs: every table's columns, then ``static``."""
+        for t in self.tables.values():
+            t.flush()
+            if t.chunks_stored == 0:  # never logged a row: its columns exist, empty
+                self.store.append(t.name, t.empty_columns())
+                t.chunks_stored = 1
+        return self.store.result(dict(static or {}))

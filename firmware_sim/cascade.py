@@ -254,7 +254,7 @@ class CascadeController(Device):
         self.faults: list[tuple[int, Fault]] = []
         self._ref_k0 = 0
         self._ref: tuple[list[list[float]], list[list[float]], list[int], list[int]] = ([], [], [], [])
-        self._rows: list[tuple[float, ...]] = []
+        self._rows = self.logbook.table("log", dict.fromkeys(self.LOG_COLUMNS))
 
     # -- events ---------------------------------------------------------------------------
     def on_event(self, t_ns: int, event: Event, outputs: Outputs) -> None:
@@ -348,11 +348,11 @@ class CascadeController(Device):
             self.omega_prev[a] = w
             out.append(tau * self.volts_per_nm)
             row_cmd.append(w_cmd)
-        self._rows.append((t_ns * 1e-9, *(r / self.rad_per_mm for r in ref),
-                           *(v / self.rad_per_mm * 60.0 for v in vref),
-                           *(x / self.rad_per_mm for x in theta), *(v / self.rad_per_mm * 60.0 for v in self.omega_prev),
-                           *(v / self.rad_per_mm * 60.0 for v in row_cmd), *(o / self.volts_per_nm for o in out),
-                           float(phase), float(move), 1.0 if halted else 0.0))
+        self._rows.append(t_ns * 1e-9, *(r / self.rad_per_mm for r in ref),
+                          *(v / self.rad_per_mm * 60.0 for v in vref),
+                          *(x / self.rad_per_mm for x in theta), *(v / self.rad_per_mm * 60.0 for v in self.omega_prev),
+                          *(v / self.rad_per_mm * 60.0 for v in row_cmd), *(o / self.volts_per_nm for o in out),
+                          float(phase), float(move), 1.0 if halted else 0.0)
         self.theta_prev = theta
         if halted and t_ns >= self.halted_at_ns + self.halt_hold_ns:  # type: ignore[operator]
             self.state = DeviceState.FAULT
@@ -368,14 +368,13 @@ class CascadeController(Device):
                                           "vel_cmd_mm_per_min", "torque_cmd_nm") for a in AXES),
                    "phase", "move", "halted")
 
-    def logs(self) -> dict[str, npt.NDArray[np.float64]]:
+    def logs(self) -> Mapping[str, npt.NDArray[np.float64]]:
         """Servo-rate arrays (:attr:`LOG_COLUMNS`, time ``t_s``; positions in mm of slide, velocities
         in mm/min, torques in N·m), ``halt_t_s`` and ``fault_t_s`` (0 or 1 element each)."""
-        rows = np.array(self._rows, dtype=np.float64).reshape(-1, len(self.LOG_COLUMNS))
-        out = {name: rows[:, i].copy() for i, name in enumerate(self.LOG_COLUMNS)}
-        out["halt_t_s"] = np.array([] if self.halted_at_ns is None else [self.halted_at_ns * 1e-9])
-        out["fault_t_s"] = np.array([self.faults[0][0] * 1e-9] if self.faults else [])
-        return out
+        return self.logbook.result({
+            "halt_t_s": np.array([] if self.halted_at_ns is None else [self.halted_at_ns * 1e-9]),
+            "fault_t_s": np.array([self.faults[0][0] * 1e-9] if self.faults else []),
+        })
 
 
 # -- bus-free lock-step runner -----------------------------------------------------------------

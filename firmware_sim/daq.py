@@ -33,7 +33,7 @@ See docs/daq.md for the choices (cut-off, capture variants, filter rate, delay).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -234,7 +234,7 @@ class Daq(Device):
         self.input_saturated_samples = 0
         self.output_saturated_samples = 0
         self.late_events = 0
-        self._log: dict[str, list[Any]] = {k: [] for k in _LOG_KEYS}
+        self._log = self.logbook.table("daq", _LOG_FIELDS, self._log_columns)
 
     def _window_samples(self, rpm: float) -> int:
         rev_s = 60.0 / rpm
@@ -357,13 +357,12 @@ class Daq(Device):
                 return
             sel = slice(first, m, step)
             n_log = len(range(first, m, step))
-        lg = self._log
-        lg["blocks"].append((k0 + first, n_log, int(mode)))
-        for key, arr in (("force_n", force_n), ("butter_n", butter), ("captured_n", captured),
-                         ("filtered_n", filtered), ("out_v", pin)):
-            lg[key].append(arr if sel is None else arr[sel])
-        if self.yz_resultant:
-            lg["um_per_n"].append(um_per_n if sel is None else um_per_n[sel])  # type: ignore[index]
+        if sel is None:
+            self._log.append(k0 + first, n_log, int(mode), force_n, butter, captured, filtered, pin,
+                             um_per_n if self.yz_resultant else None)
+        else:
+            self._log.append(k0 + first, n_log, int(mode), force_n[sel], butter[sel], captured[sel], filtered[sel],
+                             pin[sel], um_per_n[sel] if self.yz_resultant else None)  # type: ignore[index]
 
     def _chain_compiled(self, v_in: ArrayF, mode: Mode) -> tuple[ArrayF, ArrayF, ArrayF, ArrayF, ArrayF, bool, bool]:
         """The chain of one block in one call of :func:`firmware_sim.kernels.daq_block` (the same
@@ -432,7 +431,7 @@ class Daq(Device):
         return bool(mask[-1])
 
     # ------------------------------------------------------------------ logs
-    def logs(self) -> dict[str, npt.NDArray[np.float64]]:
+    def logs(self) -> Mapping[str, npt.NDArray[np.float64]]:
         """Per logged tick (every ``daq.log_every``-th tick, k mod n = 0; all ticks by default).
 
         ``daq_t_s`` time of the tick; ``daq_force_n`` (n, 3) force after the A/D in N;
@@ -445,34 +444,32 @@ class Daq(Device):
         where the computed output hit a rail; ``daq_mode`` the
         :class:`~protocols.frames.Mode` value in force at the tick.
         """
-        lg = self._log
-        blocks = lg["blocks"]
+        return self.logbook.result()
 
-        def cat(key: str, shape: tuple[int, ...] = ()) -> ArrayF:
-            parts = lg[key]
-            return np.concatenate(parts) if parts else np.zeros((0, *shape))
-
+    def _log_columns(self, lg: dict[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+        """The logged columns of a chunk of blocks (the model outputs are pure functions of
+        ``filtered`` and the mode, so they are derived here, row by row)."""
         step = self.log_every
-        ticks = (np.concatenate([np.arange(k, k + n * step, step) for k, n, _ in blocks])
-                 if blocks else np.zeros(0, dtype=np.int64))
-        modes = (np.concatenate([np.full(n, md, dtype=np.int64) for _, n, md in blocks])
-                 if blocks else np.zeros(0, dtype=np.int64))
-        filtered = cat("filtered_n")
-        deflection = filtered * (cat("um_per_n") if self.yz_resultant else self._um_per_n)
+        ticks = (np.concatenate([np.arange(k, k + n * step, step) for k, n in zip(lg["k"], lg["n"], strict=True)])
+                 if lg["k"].size else np.zeros(0, dtype=np.int64))
+        modes = (np.concatenate([np.full(n, md, dtype=np.int64) for n, md in zip(lg["n"], lg["mode"], strict=True)])
+                 if lg["k"].size else np.zeros(0, dtype=np.int64))
+        filtered = lg["filtered_n"]
+        deflection = filtered * (lg["um_per_n"] if self.yz_resultant else self._um_per_n)
         depth = depth_um_from_force(filtered)
         prediction = np.where(modes == int(Mode.DEFLECTION), deflection,
                               np.where(modes == int(Mode.DEPTH), depth, 0.0))
         saturated = self.dac.saturated_mask(prediction * self.out_volts_per_um)
         return {
             "daq_t_s": ticks * self.sample_period_s,
-            "daq_force_n": cat("force_n", (3,)),
-            "daq_butter_n": cat("butter_n"),
-            "daq_captured_n": cat("captured_n"),
+            "daq_force_n": lg["force_n"],
+            "daq_butter_n": lg["butter_n"],
+            "daq_captured_n": lg["captured_n"],
             "daq_filtered_n": filtered,
             "daq_deflection_um": deflection,
             "daq_depth_um": depth,
             "daq_prediction_um": prediction,
-            "daq_out_v": cat("out_v"),
+            "daq_out_v": lg["out_v"],
             "daq_out_saturated": saturated.astype(np.float64),
             "daq_mode": modes.astype(np.float64),
         }
@@ -482,4 +479,8 @@ class Daq(Device):
 _ZEROS = np.zeros(256)
 _ZEROS.flags.writeable = False
 
-_LOG_KEYS = ("blocks", "force_n", "butter_n", "captured_n", "filtered_n", "out_v", "um_per_n")
+#: What one DAQ block logs: its first logged tick, how many, the mode, then per logged tick.
+_LOG_FIELDS: dict[str, tuple[int, ...] | None] = {
+    "k": None, "n": None, "mode": None, "force_n": (3,), "butter_n": (), "captured_n": (), "filtered_n": (),
+    "out_v": (), "um_per_n": (),
+}

@@ -290,7 +290,7 @@ class FeedDrive(Device):
         self.overload = [False, False, False]
         self.limited = [False, False, False]  # torque clipped since the last status sample
         self.fault_t_ns: int | None = None
-        self._rows: list[tuple[float, ...]] = []
+        self._rows = self.logbook.table("log", dict.fromkeys(self.LOG_COLUMNS))
 
     # -- loads ----------------------------------------------------------------------------
     def _ext_torques(self, t_ns: int) -> tuple[list[float], list[float]]:
@@ -400,17 +400,14 @@ class FeedDrive(Device):
 
     def _log(self, t_ns: int, cmd: list[float], ext: list[float], mst: list[float]) -> None:
         mm = self.lead_m * 1e3 / (2.0 * math.pi)
-        self._rows.append((t_ns * 1e-9, *(x * mm for x in self.theta), *(w * mm * 60.0 for w in self.omega),
-                           *self.tau_m, *cmd, *ext, *mst))
+        self._rows.append(t_ns * 1e-9, *(x * mm for x in self.theta), *(w * mm * 60.0 for w in self.omega),
+                          *self.tau_m, *cmd, *ext, *mst)
 
-    def logs(self) -> dict[str, npt.NDArray[np.float64]]:
+    def logs(self) -> Mapping[str, npt.NDArray[np.float64]]:
         """Encoder-rate arrays (:attr:`LOG_COLUMNS`, time ``t_s``): true slide position (mm),
         velocity (mm/min), motor torque, commanded torque, external and static torque (N·m),
         sampled at the encoder instants before the step; ``fault_t_s`` (0 or 1 element)."""
-        rows = np.array(self._rows, dtype=np.float64).reshape(-1, len(self.LOG_COLUMNS))
-        out = {name: rows[:, i].copy() for i, name in enumerate(self.LOG_COLUMNS)}
-        out["fault_t_s"] = np.array([] if self.fault_t_ns is None else [self.fault_t_ns * 1e-9])
-        return out
+        return self.logbook.result({"fault_t_s": np.array([] if self.fault_t_ns is None else [self.fault_t_ns * 1e-9])})
 
 
 def drive_params(values: Mapping[str, ParamValue] | None = None) -> Params:

@@ -35,6 +35,7 @@ encoders are those of :class:`firmware_sim.machine.Machine` (same parameters).
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -246,7 +247,11 @@ class LargeGrooveMachine(Device):
                          np.zeros((len(self.lc_filters[1][1]) - 1, 1))]
         self.saturated = np.zeros(3, dtype=np.int64)
         self._sat_noted = False
-        self._log: dict[str, list[Any]] = {k: [] for k in _LOG_KEYS}
+        self._ticks_logged = 0  # internal ticks handed to the process table's chunks so far
+        self._process_log = self.logbook.table("process", {"tick_t": (), "force": (3,), "gamma": (), "d_nom": ()},
+                                               self._process_columns)
+        self._slide_log = self.logbook.table("slide", {"slide_t": (), "slide_um": (3,)}, _slide_columns)
+        self._pass_log = self.logbook.table("pass", dict.fromkeys(_PASS_FIELDS), _pass_columns)
 
     # --- events ------------------------------------------------------------------------
 
@@ -380,16 +385,11 @@ class LargeGrooveMachine(Device):
             local = (force[:, :, None] * shape).sum(axis=1)
             f_xyz = self._to_machine(local, gamma)
             self._loadcell(tick_t, k0, f_xyz, outputs)
-            lg = self._log
-            lg["tick_t"].append(tick_t)
-            lg["force"].append(f_xyz)
-            lg["gamma"].append(gamma)
-            lg["d_nom"].append(d_nom)
+            self._process_log.append(tick_t, f_xyz, gamma, d_nom)
         if enc_t.size:
             enc_um = pos[nt:]
             outputs.emit("encoder", np.rint(enc_um / self.um_per_count))
-            self._log["slide_t"].append(enc_t)
-            self._log["slide_um"].append(enc_um)
+            self._slide_log.append(enc_t, enc_um)
 
     def _pass(self, t_ns: int, inputs: Inputs) -> None:
         """Tooth pass: the flute stamps the ball at its deflected position; chips and mean force update."""
@@ -425,9 +425,7 @@ class LargeGrooveMachine(Device):
         mean_local = (force[0, :, None] * self.wave.per_depth(self.wave.mean, np.minimum(
             depth[0], self.wave.max_depth_um))).sum(axis=0)
         self.f_mean = self._to_machine(mean_local[None, :], gamma)[0]  # acts on the tool slide (machine.py)
-        lg = self._log
-        lg["pass_t"].append(t_ns)
-        lg["pass_row"].append((float(j), g, f_j, defl, float(depth[0, j]), float(d_nom[0]), float(pos[0, 0])))
+        self._pass_log.append(t_ns, float(j), g, f_j, defl, float(depth[0, j]), float(d_nom[0]), float(pos[0, 0]))
 
     def _stamp_centreline(self, x_um: float, bottom_um: float, radius_um: float) -> None:
         """Rough pass: the ball's lower profile ``bottom + R − √(R² − Δx²)`` along the centreline."""
@@ -446,7 +444,7 @@ class LargeGrooveMachine(Device):
 
     # --- results -----------------------------------------------------------------------
 
-    def logs(self) -> dict[str, npt.NDArray[np.float64]]:
+    def logs(self) -> Mapping[str, npt.NDArray[np.float64]]:
         """Logged arrays (units in the names).
 
         Per internal tick (every ``machine.log_decimation``-th): ``process_t_s``,
@@ -457,31 +455,34 @@ class LargeGrooveMachine(Device):
         ``pass_depth_nominal_um``, ``pass_x_um``. Section: ``section_gamma_rad``,
         ``section_radius_um`` (now), ``section_before_um``; ``tool_stiffness_n_per_m`` (k_a, k_r).
         """
-        lg = self._log
-        step = self.log_step
-
-        def cat(key: str, shape: tuple[int, ...] = (0,)) -> ArrayF:
-            return np.concatenate(lg[key]) if lg[key] else np.zeros(shape)
-
-        rows = np.array(lg["pass_row"], dtype=np.float64).reshape(-1, 7)
-        out = {
-            "process_t_s": cat("tick_t")[::step] * 1e-9,
-            "force_true_n": cat("force", (0, 3))[::step],
-            "gamma_rad": cat("gamma")[::step],
-            "depth_nominal_um": cat("d_nom")[::step],
-            "slide_t_s": cat("slide_t") * 1e-9,
-            "slide_um": cat("slide_um", (0, 3)),
-            "pass_t_s": np.array(lg["pass_t"], dtype=np.float64) * 1e-9,
+        return self.logbook.result({
             "section_gamma_rad": self.section.gamma_rad.copy(),
             "section_radius_um": self.section.rho_um.copy(),
             "section_before_um": self.section_before.rho_um.copy(),
             "tool_stiffness_n_per_m": np.array([self.k_a, self.k_r]),
             "saturated_samples": self.saturated.astype(np.float64),
+        })
+
+    def _process_columns(self, raw: dict[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+        """Every ``log_step``-th internal tick of the run (counted from the first), chunk by chunk."""
+        sl = slice((-self._ticks_logged) % self.log_step, None, self.log_step)
+        self._ticks_logged += len(raw["tick_t"])
+        return {
+            "process_t_s": raw["tick_t"][sl] * 1e-9,
+            "force_true_n": raw["force"][sl],
+            "gamma_rad": raw["gamma"][sl],
+            "depth_nominal_um": raw["d_nom"][sl],
         }
-        for i, key in enumerate(("pass_flute", "pass_gamma_rad", "pass_force_n", "pass_deflection_um",
-                                 "pass_depth_um", "pass_depth_nominal_um", "pass_x_um")):
-            out[key] = rows[:, i].copy()
-        return out
+
+
+def _slide_columns(raw: dict[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+    return {"slide_t_s": raw["slide_t"] * 1e-9, "slide_um": raw["slide_um"]}
+
+
+def _pass_columns(raw: dict[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+    out = {key: raw[key].copy() for key in _PASS_FIELDS[1:]}
+    out["pass_t_s"] = raw["pass_t"] * 1e-9
+    return out
 
 
 def _propagate(x: ArrayF, v: ArrayF, a: ArrayF, p: ArrayF, h_s: ArrayF) -> tuple[ArrayF, ArrayF]:
@@ -491,6 +492,8 @@ def _propagate(x: ArrayF, v: ArrayF, a: ArrayF, p: ArrayF, h_s: ArrayF) -> tuple
     return x + v * e1 + a * e2, v * decay + a * e1
 
 
-_LOG_KEYS = ("tick_t", "force", "gamma", "d_nom", "slide_t", "slide_um", "pass_t", "pass_row")
+#: One row per tooth pass: its time (ns), then the logged columns.
+_PASS_FIELDS = ("pass_t", "pass_flute", "pass_gamma_rad", "pass_force_n", "pass_deflection_um", "pass_depth_um",
+                "pass_depth_nominal_um", "pass_x_um")
 
 __all__ = ["TOOL2_NORMAL_N_PER_M", "TOOLS", "LargeGrooveMachine", "tool_stiffness_n_per_m"]

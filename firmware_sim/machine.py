@@ -45,7 +45,7 @@ from __future__ import annotations
 import bisect
 import functools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import Any, ClassVar
 
 import numpy as np
@@ -400,9 +400,10 @@ class Machine(Device):
         self.conditions_feed_mm_per_min = float("nan")
         self._build_surface(rng_setup)
         #: one row per tooth pass, the columns of _PASS_KEYS
-        self._pass_rows: list[tuple[float, ...]] = []
-        self._raw: dict[str, list[npt.NDArray[Any]]] = {k: [] for k in ("tick_t", "force", "z_um", "d_nom", "turns",
-                                                                "slide_t", "slide_um")}
+        self._pass_log = self.logbook.table("pass", dict.fromkeys(_PASS_KEYS))
+        self._process_log = self.logbook.table(
+            "process", {"tick_t": (), "force": (3,), "z_um": (), "d_nom": (), "turns": ()}, self._process_columns)
+        self._slide_log = self.logbook.table("slide", {"slide_t": (), "slide_um": (3,)}, self._slide_columns)
         self._servo_hist_t: list[int] = [0]
         #: the compiled path's anchor as kernel rows (None: take it from the attributes above)
         self._anchor_rows: tuple[npt.NDArray[np.int64], ArrayF, ArrayF] | None = None
@@ -697,8 +698,7 @@ class Machine(Device):
         if ne:
             enc_um = pos_um[nc:]
             outputs.emit("encoder", np.rint(enc_um * (1.0 / self.um_per_count)))
-            self._raw["slide_t"].append(all_t[nc:])
-            self._raw["slide_um"].append(enc_um)
+            self._slide_log.append(all_t[nc:], enc_um)
 
     def _anchors_compiled(self, t1: int, inputs: Inputs) -> tuple[npt.NDArray[np.int64], ArrayF, ArrayF]:
         """:meth:`_new_anchors` (and the trimming of :meth:`_chunk`) in
@@ -789,8 +789,7 @@ class Machine(Device):
             self._passes(all_t[nt:nc], m_first, pos[nt:nc], sol[nt:nc], chips)
         if ne:
             outputs.emit("encoder", counts)
-            self._raw["slide_t"].append(all_t[nc:])
-            self._raw["slide_um"].append(pos[nc:])
+            self._slide_log.append(all_t[nc:], pos[nc:])
 
     def _ticks(self, tick_t: npt.NDArray[np.int64], k0: int, z_um: ArrayF, d_nom: ArrayF, sol: ArrayF,
                outputs: Outputs) -> None:
@@ -808,22 +807,13 @@ class Machine(Device):
     def _log_ticks(self, tick_t: npt.NDArray[np.int64], k0: int, force: ArrayF, z_um: ArrayF, d_nom: ArrayF,
                    turns: ArrayF) -> None:
         """Process log of the ticks (every ``log_step``-th): time, force on the tool, slide z, depth, angle."""
-        raw = self._raw
         if self.log_step == 1:  # every tick (the default): no slicing
-            raw["tick_t"].append(tick_t)
-            raw["force"].append(force)
-            raw["z_um"].append(z_um)
-            raw["d_nom"].append(d_nom)
-            raw["turns"].append(turns)
+            self._process_log.append(tick_t, force, z_um, d_nom, turns)
             return
         s0 = (-k0) % self.log_step
         if s0 < tick_t.size:
             sl = slice(s0, None, self.log_step)
-            raw["tick_t"].append(tick_t[sl])
-            raw["force"].append(force[sl])
-            raw["z_um"].append(z_um[sl])
-            raw["d_nom"].append(d_nom[sl])
-            raw["turns"].append(turns[sl])
+            self._process_log.append(tick_t[sl], force[sl], z_um[sl], d_nom[sl], turns[sl])
 
     def _passes(self, pass_t: npt.NDArray[np.int64], m_first: int, pos_um: ArrayF, sol: ArrayF,
                 chips_um: ArrayF) -> None:
@@ -837,7 +827,7 @@ class Machine(Device):
         # the array form, without numpy's per-call cost on one-element arrays
         reach_um, min_chip = self._reach_list, self.min_chip_um
         d_tab, c_tab = self._comp_depth, self.bottom_compliance_um_per_n
-        pos, chips, rows = pos_um.tolist(), chips_um.tolist(), self._pass_rows
+        pos, chips, rows = pos_um.tolist(), chips_um.tolist(), self._pass_log
         for i, t in enumerate(pass_t.tolist()):
             j = (m_first + i) % self.flutes
             f_b, _, depth = sol[i, j].tolist()  # this pass's flute: F at the bottom, peak F, depth cut
@@ -846,7 +836,7 @@ class Machine(Device):
             bottom = pos[i][2] + defl - reach_um[j]
             if chips[i][j] >= min_chip:
                 self._stamp_one(pos[i][0], bottom)
-            rows.append((t * 1e-9, float(j), pos[i][0], pos[i][2], f_b, defl, depth, bottom))
+            rows.append(t * 1e-9, float(j), pos[i][0], pos[i][2], f_b, defl, depth, bottom)
 
     def _stamp_one(self, xp: float, bp: float) -> None:
         """Material removed = min envelope of the ball's lower profile ``R − √(R² − Δx²)``,
@@ -867,7 +857,7 @@ class Machine(Device):
 
     # --- results -----------------------------------------------------------------------
 
-    def logs(self) -> dict[str, npt.NDArray[np.float64]]:
+    def logs(self) -> Mapping[str, npt.NDArray[np.float64]]:
         """Logged arrays; see docs/machine-model.md for the list and units.
 
         Per logged force sample (``process_t_s``): ``force_true_n`` (n, 3) force on the
@@ -877,36 +867,49 @@ class Machine(Device):
         flute, x, slide z, force at the slot bottom, deflection, depth cut, bottom height.
         The surface map: ``surface_x_mm``, ``surface_um`` (now), ``surface_before_um``.
         """
+        return self.logbook.result({
+            "surface_x_mm": np.asarray(self.x_grid_um / 1000.0, dtype=np.float64),
+            "surface_um": self.surface_um.copy(),
+            "surface_before_um": self.surface_before_um.copy(),
+            "saturated_samples": self.saturated.astype(np.float64),
+            "tool_stiffness_n_per_m": np.array([self.k_true]),
+        })
 
-        def cat(key: str, shape: tuple[int, ...] = (0,)) -> npt.NDArray[np.float64]:
-            parts = self._raw[key]
-            return np.concatenate(parts) if parts else np.zeros(shape)
+    def _process_columns(self, raw: dict[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+        """The process table's columns from its raw blocks (elementwise: chunk by chunk).
 
-        out: dict[str, npt.NDArray[np.float64]] = {}
-        force = cat("force", (0, 3))
-        z = cat("z_um")
-        defl = force @ self.z_compliance_um_per_n
-        out["process_t_s"] = cat("tick_t") * 1e-9
-        out["force_true_n"] = force
-        out["tip_z_um"] = z + defl
-        out["deflection_um"] = defl
-        out["slot_depth_um"] = cat("d_nom")
-        out["spindle_angle_rad"] = np.mod(cat("turns") * (2 * np.pi / self.wave.n_angle), 2 * np.pi)
-        slide_t = cat("slide_t")
-        out["slide_t_s"] = slide_t * 1e-9
-        out["slide_um"] = cat("slide_um", (0, 3))
+        The tip's z deflection is row z of the compliance matrix times the force, summed in a
+        fixed order per row (a matrix product's rows depend on how many rows it is given, in the
+        last bit: BLAS handles a block's tail rows with another kernel).
+        """
+        force = raw["force"]
+        c = self.z_compliance_um_per_n
+        defl = force[:, 0] * c[0] + force[:, 1] * c[1] + force[:, 2] * c[2]
+        return {
+            "process_t_s": raw["tick_t"] * 1e-9,
+            "force_true_n": force,
+            "tip_z_um": raw["z_um"] + defl,
+            "deflection_um": defl,
+            "slot_depth_um": raw["d_nom"],
+            "spindle_angle_rad": np.mod(raw["turns"] * (2 * np.pi / self.wave.n_angle), 2 * np.pi),
+        }
+
+    def _slide_columns(self, raw: dict[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+        """The slide table's columns; ``servo_v`` is the servo input held at each encoder instant.
+
+        The servo history is complete up to the chunk's last instant (a chunk is logged
+        after the anchors up to its end were read); entries older than the last one at or
+        before that instant are no longer needed and are dropped.
+        """
+        slide_t = raw["slide_t"]
         hist_t = np.array(self._servo_hist_t, dtype=np.int64)
+        if not slide_t.size:
+            return {"slide_t_s": slide_t * 1e-9, "slide_um": raw["slide_um"], "servo_v": np.zeros((0, 3))}
         hist_u = np.array(self._servo_hist_u)
-        out["servo_v"] = hist_u[np.searchsorted(hist_t, slide_t, side="right") - 1] if slide_t.size else np.zeros((0, 3))
-        passes = np.array(self._pass_rows, dtype=np.float64).reshape(-1, len(_PASS_KEYS))
-        for c, k in enumerate(_PASS_KEYS):
-            out[k] = passes[:, c].copy()
-        out["surface_x_mm"] = np.asarray(self.x_grid_um / 1000.0, dtype=np.float64)
-        out["surface_um"] = self.surface_um.copy()
-        out["surface_before_um"] = self.surface_before_um.copy()
-        out["saturated_samples"] = self.saturated.astype(np.float64)
-        out["tool_stiffness_n_per_m"] = np.array([self.k_true])
-        return out
+        idx = np.searchsorted(hist_t, slide_t, side="right") - 1
+        keep = int(idx[-1])
+        del self._servo_hist_t[:keep], self._servo_hist_u[:keep]
+        return {"slide_t_s": slide_t * 1e-9, "slide_um": raw["slide_um"], "servo_v": hist_u[idx]}
 
 
 def seed_load_cell(dev: Any, p: Params) -> np.random.Generator:

@@ -434,8 +434,8 @@ class Pmac(Device):
         self._seq = 0
         self._conditions: tuple[int, float] | None = None
         # logs
-        self._rows: list[tuple[float, ...]] = []
-        self._adc_log: list[tuple[npt.NDArray[np.int64], npt.NDArray[np.float64]]] = []
+        self._rows = self.logbook.table("loop", dict.fromkeys(LOG_COLUMNS))
+        self._adc_log = self.logbook.table("adc", {"t": (), "volts": (4,)}, _adc_columns)
 
     # --- clocks ----------------------------------------------------------------------------
 
@@ -450,7 +450,7 @@ class Pmac(Device):
             t_a = np.arange(j0, j1, dtype=np.int64) * a_period
             pins = np.concatenate((inputs.sample("force", t_a), inputs.sample("daq_out", t_a)), axis=1)
             volts, sat = self.acc28a.convert(pins)
-            self._adc_log.append((t_a, volts))
+            self._adc_log.append(t_a, volts)
             if sat is not None:
                 for c in range(4):
                     if sat[c] and not self._adc_sat_noted[c]:
@@ -571,12 +571,12 @@ class Pmac(Device):
             out[a] = (lo if c < lo else hi if c > hi else c) * lsb
         self.servo_v = out
         px, py, pz = pids
-        self._rows.append((
+        self._rows.append(
             t_ns * 1e-9, des[0], des[1], des[2], enc[0], enc[1], enc[2], fe0, fe1, fe2, fe0, ey, ez,
             px.p_v, px.i_v, px.d_v, py.p_v, py.i_v, py.d_v, pz.p_v, pz.i_v, pz.d_v,
             out[0], out[1], out[2], fz, fz_filt, pmac_defl, pmac_depth, daq_um, daq_f_um, depth_d, comp,
             float(mode), float(in_groove), float(eng.step_index), float(_STATE_CODE[self.state]),
-        ))
+        )
         return out
 
     # --- program and events ------------------------------------------------------------------
@@ -909,14 +909,15 @@ class Pmac(Device):
 
     # --- logs ------------------------------------------------------------------------------------
 
-    def logs(self) -> dict[str, npt.NDArray[np.float64]]:
+    def logs(self) -> Mapping[str, npt.NDArray[np.float64]]:
         """Loop-rate arrays (:data:`LOG_COLUMNS`, time ``loop_t_s``) and A/D-rate arrays
         (``adc_t_s``, ``adc_fx_v``, ``adc_fy_v``, ``adc_fz_v``, ``adc_daq_v``: quantised volts)."""
-        rows = np.array(self._rows, dtype=np.float64).reshape(-1, len(LOG_COLUMNS))
-        out = {name: rows[:, i].copy() for i, name in enumerate(LOG_COLUMNS)}
-        t_a = np.concatenate([t for t, _ in self._adc_log]) if self._adc_log else np.zeros(0, dtype=np.int64)
-        v_a = np.concatenate([v for _, v in self._adc_log]) if self._adc_log else np.zeros((0, 4))
-        out["adc_t_s"] = t_a.astype(np.float64) * 1e-9
-        for i, name in enumerate(("adc_fx_v", "adc_fy_v", "adc_fz_v", "adc_daq_v")):
-            out[name] = v_a[:, i].copy()
-        return out
+        return self.logbook.result()
+
+
+def _adc_columns(raw: dict[str, npt.NDArray[Any]]) -> dict[str, npt.NDArray[Any]]:
+    """The A/D table's columns: time in s and one column per ACC-28A channel."""
+    out = {"adc_t_s": raw["t"].astype(np.float64) * 1e-9}
+    for i, name in enumerate(("adc_fx_v", "adc_fy_v", "adc_fz_v", "adc_daq_v")):
+        out[name] = raw["volts"][:, i].copy()
+    return out
