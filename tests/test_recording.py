@@ -241,7 +241,8 @@ def test_mcap_library_reads_it(recorded: dict[str, Any]) -> None:
     assert {"/can/sensor", "/can/control", "/signals/force", "/signals/encoder", "/events/control",
             "/notes"} <= topics
     names = {a.name for a in make_reader(recorded["path"].open("rb")).iter_attachments()}
-    assert {"rig.toml", "run.json", "summary.json", "hilbridge.dbc", "logs/pmac.npz.zst"} <= names
+    assert {"rig.toml", "run.json", "summary.json", "hilbridge.dbc", "logs/pmac/index.json",
+            "logs/pmac/loop_t_s/0.npy.zst", "traffic/pmac/index.json"} <= names
 
 
 # --- bad input --------------------------------------------------------------------------------
@@ -440,14 +441,15 @@ def test_corrupt_chunk_and_corrupt_logs_are_named(recorded: dict[str, Any], tmp_
     # the scan stops at the damaged chunk and says how much it kept and discarded
     assert not r.complete and "chunk at byte" in r.problem and "discarded" in r.problem
     assert logs_hash(r.require_run().logs) == recorded["summary"]["logs_sha256"]
-    log = next(a for a in summary.attachment_indexes if a.name == "logs/machine.npz.zst")
+    log = next(a for a in summary.attachment_indexes if a.name == "logs/machine/force_true_n/0.npy.zst")
     bad = bytearray(data)
     mid = log.offset + log.length // 2
     bad[mid:mid + 16] = bytes(b ^ 0xFF for b in bad[mid:mid + 16])
     path2 = tmp_path / "logs.mcap"
     path2.write_bytes(bytes(bad))
-    with pytest.raises(RecordingError, match=r"logs\.mcap: the logs of machine .* are damaged"):
-        load_recording(path2)
+    run = load_recording(path2).require_run()  # log blocks are read when used: the damage shows then
+    with pytest.raises(RecordingError, match=r"logs\.mcap: block 0 of the log logs/machine/force_true_n is damaged"):
+        logs_hash(run.logs)
 
 
 def test_fast_chunk_builder_writes_mcaps_own_bytes() -> None:

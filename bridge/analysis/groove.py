@@ -18,7 +18,7 @@ Definitions (µm, along the groove's x):
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -27,16 +27,43 @@ import numpy.typing as npt
 
 from bridge.analysis.hashing import logs_hash, sha256_of_arrays
 from bridge.rig.config import Rig
-from bridge.runtime.node import TRAFFIC_WINDOW_NS
+from bridge.runtime.logstore import LogColumn, column, row_blocks, rows_between, searchsorted
 from bridge.runtime.results import RunOutput
+from bridge.runtime.traffic import TRAFFIC_COLUMNS, TRAFFIC_WINDOW_NS
 from firmware_sim.base import ArrayF
 from protocols.busload import bus_loads, frame_time_s
 from protocols.errors import HilbridgeError
 
 
+@dataclass(frozen=True)
+class Series:
+    """A logged signal against its time, read from the logs as needed (the report's plots).
+
+    ``channel`` picks one column of a multi-channel log (the DAQ's F_z of ``daq_force_n``).
+    """
+
+    t_s: LogColumn
+    values: LogColumn
+    channel: int | None = None
+
+    def read(self, start: int = 0, stop: int | None = None) -> tuple[ArrayF, ArrayF]:
+        """(t, value) of rows ``start`` to ``stop``."""
+        v = self.values.read(start, stop)
+        return self.t_s.read(start, stop), (v[:, self.channel] if self.channel is not None and v.ndim == 2 else v)
+
+    def blocks(self) -> Iterator[tuple[ArrayF, ArrayF]]:
+        """(t, value) in consecutive blocks of bounded size."""
+        for start, t in self.t_s.blocks():
+            yield t, self.read(start, start + len(t))[1]
+
+    def window(self, t_from: float, t_to: float) -> tuple[ArrayF, ArrayF]:
+        """(t, value) with ``t_from <= t < t_to``."""
+        return self.read(searchsorted(self.t_s, t_from, "left"), searchsorted(self.t_s, t_to, "left"))
+
+
 @dataclass
 class RunData:
-    """The arrays the report plots and the summary reduces."""
+    """The profile the report plots and the summary reduces, and the series the report plots."""
 
     x_mm: ArrayF
     desired_depth_um: ArrayF
@@ -44,9 +71,10 @@ class RunData:
     error_um: ArrayF
     encoder_depth_um: ArrayF
     measured_deflection_um: ArrayF
-    forces: dict[str, tuple[ArrayF, ArrayF]] = field(default_factory=dict)
+    forces: dict[str, Series] = field(default_factory=dict)
     bus_load: dict[str, tuple[ArrayF, ArrayF]] = field(default_factory=dict)
-    predicted_deflection_um: tuple[ArrayF, ArrayF] | None = None
+    #: maximum of the predicted deflection inside the groove (DAQ model, or the PMAC's in pmac-only)
+    max_predicted_deflection_um: float = float("nan")
 
 
 class Named(Protocol):
@@ -61,11 +89,16 @@ class NoGroove(HilbridgeError, ValueError):
 
 
 def groove_window(pmac: Mapping[str, ArrayF]) -> tuple[int, int]:
-    """Index range of the PMAC loop log that was inside the groove step."""
-    inside = np.flatnonzero(pmac["in_groove"] > 0.5)
-    if inside.size == 0:
+    """Index range of the PMAC loop log that was inside the groove step (read in blocks)."""
+    first = last = -1
+    for start, block in column(pmac, "in_groove").blocks():
+        inside = np.flatnonzero(block > 0.5)
+        if inside.size:
+            first = start + int(inside[0]) if first < 0 else first
+            last = start + int(inside[-1])
+    if first < 0:
         raise NoGroove("the PMAC log has no groove samples: did the program reach its groove step?")
-    return int(inside[0]), int(inside[-1]) + 1
+    return first, last + 1
 
 
 def measure_profile(rig: Rig, machine: Mapping[str, ArrayF], x_lo_mm: float, x_hi_mm: float) -> tuple[ArrayF, ArrayF]:
@@ -74,46 +107,65 @@ def measure_profile(rig: Rig, machine: Mapping[str, ArrayF], x_lo_mm: float, x_h
 
     p = rig.params
     talysurf = Talysurf(seed=int(p["run.seed"]), tool_radius_um=500.0 * p.f("tool.diameter_mm"))
-    prof = measure_groove(dict(machine), talysurf, groove_mm=(x_lo_mm, x_hi_mm))
+    surface = {k: machine[k] for k in ("surface_x_mm", "surface_um", "surface_before_um")}
+    prof = measure_groove(surface, talysurf, groove_mm=(x_lo_mm, x_hi_mm))
     sel = (prof.x_mm >= x_lo_mm) & (prof.x_mm <= x_hi_mm)
     return prof.x_mm[sel], -prof.z_um[sel]
 
 
+def column_max(col: LogColumn, start: int = 0, stop: int | None = None) -> float:
+    """Maximum of rows ``start`` to ``stop`` of a column, read in blocks (NaN if there are none)."""
+    out = float("nan")
+    for a, b in row_blocks(col, start, stop):
+        m = float(np.max(col.read(a, b)))
+        out = m if not out >= m else out  # NaN-safe running maximum
+    return out
+
+
 def run_data(rig: Rig, run: RunOutput) -> RunData:
-    """The profile, error, deflections, forces and bus load of a groove run (module docstring)."""
+    """The groove's profile (from the machine's surface and the PMAC's loop log) and the series
+    the report plots; every log is read by range or in blocks, never whole."""
     pmac = run.logs["pmac"]
     machine = run.logs["machine"]
     i0, i1 = groove_window(pmac)
-    xd_mm = pmac["x_desired_m"][i0:i1] * 1e3
-    dd_um = pmac["depth_desired_m"][i0:i1] * 1e6
+
+    def groove(key: str) -> ArrayF:
+        return column(pmac, key).read(i0, i1)
+
+    xd_mm = groove("x_desired_m") * 1e3
+    dd_um = groove("depth_desired_m") * 1e6
     # the groove's own coordinate: where the program started it
     x_lo, x_hi = float(xd_mm.min()), float(xd_mm.max())
     x_mm, measured = measure_profile(rig, machine, x_lo, x_hi)
     desired = np.interp(x_mm, xd_mm, dd_um)
-    xe_mm = pmac["x_encoder_m"][i0:i1] * 1e3
-    ze_um = -pmac["z_encoder_m"][i0:i1] * 1e6
+    del xd_mm, dd_um
+    xe_mm = groove("x_encoder_m") * 1e3
+    ze_um = -groove("z_encoder_m") * 1e6
     order = np.argsort(xe_mm, kind="stable")
     enc_depth = np.interp(x_mm, xe_mm[order], ze_um[order])
+    del xe_mm, ze_um, order
     d = RunData(x_mm, desired, measured, desired - measured, enc_depth, enc_depth - measured)
     daq = run.logs.get("daq", {})
     if "daq_t_s" in daq:
-        t = daq["daq_t_s"]
-        raw = daq["daq_force_n"]
-        d.forces["raw"] = (t, raw[:, 2] if raw.ndim == 2 else raw)
+        t = column(daq, "daq_t_s")
+        raw = column(daq, "daq_force_n")
+        d.forces["raw"] = Series(t, raw, 2 if len(raw.shape) == 2 else None)
         for key, name in (("butter", "daq_butter_n"), ("captured", "daq_captured_n"),
                           ("filtered", "daq_filtered_n")):
             if name in daq:
-                d.forces[key] = (t, daq[name])
-    d.forces["pmac_read"] = (pmac["loop_t_s"], pmac["fz_n"])
-    d.forces["pmac_filtered"] = (pmac["loop_t_s"], pmac["fz_filtered_n"])
+                d.forces[key] = Series(t, column(daq, name))
+    loop_t = column(pmac, "loop_t_s")
+    d.forces["pmac_read"] = Series(loop_t, column(pmac, "fz_n"))
+    d.forces["pmac_filtered"] = Series(loop_t, column(pmac, "fz_filtered_n"))
     mode = str(rig.params["pmac.compensation"])
     if mode == "pmac-only":
         k_n = _pmac_k_n(rig)
-        d.predicted_deflection_um = (pmac["loop_t_s"][i0:i1], pmac["fz_filtered_n"][i0:i1] / k_n * 1e6)
+        d.max_predicted_deflection_um = float(np.max(groove("fz_filtered_n") / k_n * 1e6))
     elif "daq_deflection_um" in daq:
-        t = daq["daq_t_s"]
-        sel = (t >= pmac["loop_t_s"][i0]) & (t <= pmac["loop_t_s"][i1 - 1])
-        d.predicted_deflection_um = (t[sel], daq["daq_deflection_um"][sel])
+        t_a, t_b = float(loop_t.read(i0, i0 + 1)[0]), float(loop_t.read(i1 - 1, i1)[0])
+        j0, j1 = rows_between(column(daq, "daq_t_s"), t_a, t_b)
+        if j1 > j0:
+            d.max_predicted_deflection_um = column_max(column(daq, "daq_deflection_um"), j0, j1)
     d.bus_load = bus_load_series(rig, run)
     return d
 
@@ -127,36 +179,69 @@ def _pmac_k_n(rig: Rig) -> float:
 
 
 def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[ArrayF, ArrayF]]:
-    """Load of every bus per 10 ms window of virtual time, from the frames nodes really sent."""
-    windows: dict[str, dict[int, float]] = defaultdict(lambda: defaultdict(float))
-    for stats in run.stats.values():
-        for bus, win, dlc, fd, ext, count in stats.get("traffic", []):
-            spec = rig.harness.bus(bus)
-            t = frame_time_s(int(dlc), fd=bool(fd), extended=bool(ext), brs=bool(fd) and spec.data_bitrate > 0,
-                             bitrate=spec.bitrate, data_bitrate=spec.data_bitrate)
-            windows[bus][int(win)] += count * t
+    """Load of every bus per 10 ms window of virtual time, from the frames nodes really sent.
+
+    Reads each node's traffic table (:mod:`bridge.runtime.traffic`) block by block: the
+    memory is one float per bus and window, not the table.
+    """
+    buses = list(rig.harness.buses)
+    busy: dict[int, ArrayF] = {}
+    for node in run.stats:
+        tr = run.traffic.get(node) if run.traffic else None
+        if tr is None:
+            continue
+        cols = {k: column(tr, k) for k in TRAFFIC_COLUMNS}
+        for start, bus in cols["bus"].blocks():
+            stop = start + len(bus)
+            win, dlc, fd, ext, count = (cols[k].read(start, stop) for k in TRAFFIC_COLUMNS[1:])
+            for b in np.unique(bus).astype(int):
+                spec = buses[b]
+                sel = bus == b
+                kinds, which = np.unique(np.stack((dlc[sel], fd[sel], ext[sel]), axis=1), axis=0, return_inverse=True)
+                t = np.array([frame_time_s(int(d), fd=bool(f), extended=bool(e), brs=bool(f) and spec.data_bitrate > 0,
+                                           bitrate=spec.bitrate, data_bitrate=spec.data_bitrate)
+                              for d, f, e in kinds])[which.reshape(-1)]
+                w = win[sel].astype(np.int64)
+                acc = busy.get(b, np.zeros(0))
+                if w.max() >= acc.size:
+                    acc = np.concatenate((acc, np.zeros(int(w.max()) + 1 - acc.size)))
+                np.add.at(acc, w, count[sel] * t)
+                busy[b] = acc
     out: dict[str, tuple[ArrayF, ArrayF]] = {}
     w_s = TRAFFIC_WINDOW_NS / 1e9
-    for bus, wins in windows.items():
-        idx = np.array(sorted(wins))
-        busy = np.array([wins[i] for i in idx])
-        out[bus] = ((idx + 0.5) * w_s, busy / w_s)
+    for b, acc in sorted(busy.items()):
+        idx = np.flatnonzero(acc)
+        out[buses[b].name] = ((idx + 0.5).astype(np.float64) * w_s, acc[idx] / w_s)
     return out
 
 
-def peak_to_mean(t_s: ArrayF, f: ArrayF, rpm: float, t_from: float, t_to: float) -> float:
-    """Mean over whole revolutions of the per-revolution peak over the mean force."""
-    sel = (t_s >= t_from) & (t_s < t_to)
-    t, x = t_s[sel], f[sel]
-    if len(t) < 10:
+def peak_to_mean(t_s: LogColumn, f: LogColumn, rpm: float, t_from: float, t_to: float,
+                 channel: int | None = None) -> float:
+    """Mean over whole revolutions of the per-revolution peak over the mean force.
+
+    Revolution r of the samples with ``t_from <= t < t_to`` holds those with
+    ``floor((t − t₀)·rpm/60) = r`` (t₀ the first); only whole revolutions count. Read in
+    blocks (the mean is summed block by block: it may differ from one over the whole
+    array in the last bits).
+    """
+    i0, i1 = searchsorted(t_s, t_from, "left"), searchsorted(t_s, t_to, "left")
+    if i1 - i0 < 10:
         return float("nan")
-    rev = np.floor((t - t[0]) * rpm / 60.0).astype(int)
-    n = rev.max()
+    t0 = float(t_s.read(i0, i0 + 1)[0])
+    n = int(np.floor((float(t_s.read(i1 - 1, i1)[0]) - t0) * rpm / 60.0))
     if n < 1:
         return float("nan")
-    keep = rev < n
-    peaks = np.array([x[keep][rev[keep] == r].max() for r in range(n)])
-    return float(peaks.mean() / x[keep].mean())
+    peaks = np.full(n, -np.inf)
+    total, count = 0.0, 0
+    for a, b in row_blocks(t_s, i0, i1):
+        x = f.read(a, b)
+        x = x[:, channel] if channel is not None and x.ndim == 2 else x
+        rev = np.floor((t_s.read(a, b) - t0) * rpm / 60.0).astype(int)
+        keep = rev < n
+        np.maximum.at(peaks, rev[keep], x[keep])
+        total += float(x[keep].sum())
+        count += int(keep.sum())
+    return float(peaks.mean() / (total / count))
 
 
 #: The groove's first and last this-many mm are left out of the error metrics: the
@@ -185,21 +270,23 @@ def profile_hash(d: RunData) -> str:
 
 def summarize(experiment: Named, rig: Rig, run: RunOutput, data: RunData | None = None) -> dict[str, Any]:
     """The run's summary JSON (keys documented in docs/validation.md); ``data``: the run's
-    :func:`run_data` if the caller has it already."""
+    :func:`run_data` if the caller has it already. The logs are read by range and in blocks."""
     d = data if data is not None else run_data(rig, run)
     p = rig.params
     mode = str(p["pmac.compensation"])
     core = core_mask(d.x_mm)
     max_err, rms_err = error_stats_um(d.x_mm, d.error_um)
-    max_pred = float(np.max(d.predicted_deflection_um[1])) if d.predicted_deflection_um is not None else float("nan")
+    max_pred = d.max_predicted_deflection_um
     max_meas = float(np.max(d.measured_deflection_um[core]))
     machine = run.logs["machine"]
     pmac = run.logs["pmac"]
     i0, i1 = groove_window(pmac)
     # where both maxima of the multiplication factor occur: the deepest tenth of the groove
-    t_lo = float(pmac["loop_t_s"][i0]) + 0.9 * (float(pmac["loop_t_s"][i1 - 1]) - float(pmac["loop_t_s"][i0]))
-    ratio = peak_to_mean(machine["process_t_s"], machine["force_true_n"][:, 2], p.f("pmac.spindle_rpm"),
-                         t_lo, float(pmac["loop_t_s"][i1 - 1]))
+    loop_t = column(pmac, "loop_t_s")
+    t_a, t_hi = float(loop_t.read(i0, i0 + 1)[0]), float(loop_t.read(i1 - 1, i1)[0])
+    t_lo = t_a + 0.9 * (t_hi - t_a)
+    ratio = peak_to_mean(column(machine, "process_t_s"), column(machine, "force_true_n"), p.f("pmac.spindle_rpm"),
+                         t_lo, t_hi, channel=2)
     loads = bus_loads(rig.harness)
     frames: dict[str, int] = defaultdict(int)
     for s in run.stats.values():

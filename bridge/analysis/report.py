@@ -22,7 +22,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
-from bridge.analysis.groove import END_MARGIN_MM, RunData, error_stats_um
+from bridge.analysis.groove import END_MARGIN_MM, RunData, Series, error_stats_um
 
 STYLE: dict[str, Any] = {"figure.dpi": 110, "axes.grid": True, "grid.alpha": 0.3, "font.size": 9, "legend.fontsize": 8}
 
@@ -66,15 +66,38 @@ def plot_errors(path: Path, runs: Sequence[tuple[str, RunData]], title: str) -> 
         save_figure(fig, path)
 
 
-def _envelope(t: np.ndarray, f: np.ndarray, window_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Maximum of ``f`` in consecutive windows (to show a peak envelope over a whole run)."""
-    if len(t) == 0:
-        return t, f
-    k = np.floor((t - t[0]) / window_s).astype(int)
-    n = int(k.max()) + 1
-    out = np.full(n, -np.inf)
-    np.maximum.at(out, k, f)
-    return t[0] + (np.arange(n) + 0.5) * window_s, out
+#: Points of a whole-run force line before it is drawn as its maximum per time bin.
+PLOT_POINTS = 20_000
+
+
+def envelope(series: Series, window_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Maximum of a series in consecutive windows of ``window_s`` from its first sample (the
+    peak envelope of a whole run), read in blocks: one value per window in memory."""
+    t0: float | None = None
+    out = np.zeros(0)
+    for t, f in series.blocks():
+        if not len(t):
+            continue
+        if t0 is None:
+            t0 = float(t[0])
+        k = np.floor((t - t0) / window_s).astype(int)
+        if k[-1] >= out.size:
+            out = np.concatenate((out, np.full(int(k[-1]) + 1 - out.size, -np.inf)))
+        np.maximum.at(out, k, f)
+    if t0 is None:
+        return np.zeros(0), np.zeros(0)
+    keep = np.isfinite(out)
+    return (t0 + (np.arange(out.size) + 0.5) * window_s)[keep], out[keep]
+
+
+def whole_run_line(series: Series) -> tuple[np.ndarray, np.ndarray]:
+    """A series to draw over the whole run: as logged up to :data:`PLOT_POINTS` samples, else
+    its maximum per bin of 1/PLOT_POINTS of the run (a smooth force looks the same)."""
+    n = len(series.t_s)
+    if n <= PLOT_POINTS:
+        return series.read()
+    t_first, t_last = float(series.t_s.read(0, 1)[0]), float(series.t_s.read(n - 1, n)[0])
+    return envelope(series, max((t_last - t_first) / PLOT_POINTS, 1e-9))
 
 
 def plot_forces(path: Path, d: RunData, title: str, window_s: tuple[float, float] | None = None) -> None:
@@ -83,14 +106,12 @@ def plot_forces(path: Path, d: RunData, title: str, window_s: tuple[float, float
         fig, ax = plt.subplots(figsize=(7, 3.6))
         if window_s is None:
             if "raw" in d.forces:
-                t, f = d.forces["raw"]
-                ax.plot(*_envelope(t, f, 0.006), lw=0.8, color="0.6", label="peak per revolution (DAQ A/D)")
+                ax.plot(*envelope(d.forces["raw"], 0.006), lw=0.8, color="0.6", label="peak per revolution (DAQ A/D)")
             if "captured" in d.forces:
-                t, f = d.forces["captured"]
-                ax.plot(*_envelope(t, f, 0.006), lw=1.0, label="captured maximum (per revolution)")
+                ax.plot(*envelope(d.forces["captured"], 0.006), lw=1.0, label="captured maximum (per revolution)")
             for key, label in (("filtered", "DAQ first-order filtered"), ("pmac_filtered", "PMAC filtered (eq. 7)")):
                 if key in d.forces:
-                    ax.plot(*d.forces[key], lw=1.4, label=label)
+                    ax.plot(*whole_run_line(d.forces[key]), lw=1.4, label=label)
             ax.set_title(title + ": forces over the run (Fig. 27/38 style)")
         else:
             for key, label, style in (
@@ -101,24 +122,14 @@ def plot_forces(path: Path, d: RunData, title: str, window_s: tuple[float, float
             ):
                 series = d.forces.get(key)
                 if series is not None:
-                    t, f = series
-                    sel = _window(t, window_s)
-                    ax.plot(t[sel], f[sel], label=label, **style)  # type: ignore[arg-type]
+                    ax.plot(*series.window(*window_s), label=label, **style)  # type: ignore[arg-type]
             if "pmac_read" in d.forces:
-                t, f = d.forces["pmac_read"]
-                sel = _window(t, window_s)
-                ax.plot(t[sel], f[sel], "o", ms=4, label="PMAC A/D read at 752 Hz")
+                ax.plot(*d.forces["pmac_read"].window(*window_s), "o", ms=4, label="PMAC A/D read at 752 Hz")
             ax.set_title(title + f": the DAQ chain over {1000 * (window_s[1] - window_s[0]):.0f} ms (Fig. 15/41 style)")
         ax.set_xlabel("time [s]")
         ax.set_ylabel("F_z [N]")
         ax.legend(loc="upper left", fontsize=7)
         save_figure(fig, path)
-
-
-def _window(t: np.ndarray, window_s: tuple[float, float] | None) -> np.ndarray:
-    if window_s is None:
-        return np.ones(len(t), dtype=bool)
-    return (t >= window_s[0]) & (t < window_s[1])
 
 
 def plot_busload(path: Path, d: RunData, ceilings: Mapping[str, float]) -> None:

@@ -28,7 +28,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--experiment", default="linear-groove", choices=sorted(EXPERIMENTS),
                    help="experiment whose rig this node belongs to (default linear-groove)")
     add_param_args(p)
-    p.add_argument("--out", type=Path, help="write logs (NAME.npz) and statistics (NAME.json) here")
+    p.add_argument("--out", type=Path, help="write logs (NAME.logs/, one .npy per column, as the node runs), "
+                   "the frames it sent (NAME.traffic/) and statistics (NAME.json) here")
     p.add_argument("--progress", action="store_true",
                    help="print 'ready' when on the bus, then 'progress T' lines (simulated seconds)")
     p.add_argument("--host-link", choices=["pty", "tcp", "both"], default=None,
@@ -46,7 +47,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_node(args: argparse.Namespace) -> int:
-    from bridge.rig.node_process import report_faults, save_node_output
+    from bridge.rig.node_process import keep_logs, report_faults, save_node_output
     from bridge.runtime.node import NodeRuntime
     from bridge.transports.virtual import shutdown_all
 
@@ -96,6 +97,7 @@ def cmd_node(args: argparse.Namespace) -> int:
                          heartbeat_hz=rig.params.f("node.heartbeat_hz"),
                          boot_timeout_s=math.inf if host_link is not None else rig.params.f("run.boot_timeout_s"),
                          booted_s=process_age_s())
+        keep_logs(rt, args.out)
         last = [0.0]
 
         def progress(t_ns: int) -> None:

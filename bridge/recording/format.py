@@ -2,15 +2,20 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import TYPE_CHECKING, Any
 
+from bridge.runtime.logstore import StoredLogs
 from protocols.errors import HilbridgeError
 
 if TYPE_CHECKING:
     pass
 
 
-RUN_FORMAT = "hilbridge.run.v1"
+RUN_FORMAT = "hilbridge.run.v2"
+#: Formats this software reads: v1 held each node's logs as one attachment and the frames each
+#: node sent inside run.json's statistics; v2 holds both as column blocks (below).
+RUN_FORMATS_READ = ("hilbridge.run.v1", RUN_FORMAT)
 #: What a run recording's log_time counts from (RunRecorder time_origin, hilbridge run --time-origin):
 #: the wall clock when the recording started, or zero (log_time = virtual time, the epoch in a viewer).
 TIME_ORIGINS = ("wall", "zero")
@@ -49,7 +54,22 @@ def note_level(text: str) -> int:
 
 
 LOGS_PREFIX = "logs/"
+#: v1: ``logs/<node>.npz.zst``, the node's logs as one zstd-compressed ``.npz``.
 LOGS_SUFFIX = ".npz.zst"
+#: v2: ``<prefix><node>/index.json`` (each column's dtype, shape and rows per block) and
+#: ``<prefix><node>/<column>/<k>.npy.zst`` (block k of the column, a zstd-compressed ``.npy``),
+#: prefix :data:`LOGS_PREFIX` for the device's logs and :data:`TRAFFIC_PREFIX` for the frames the
+#: node sent (bridge.runtime.traffic).
+TRAFFIC_PREFIX = "traffic/"
+BLOCK_INDEX = "index.json"
+BLOCK_SUFFIX = ".npy.zst"
+LOG_BLOCKS_FORMAT = "hilbridge.log_blocks.v1"
+
+
+def log_source(logs: Mapping[str, Any]) -> str | dict[str, Any]:
+    """What the recording writer is sent for a node's logs: the directory of logs on disk
+    (a :class:`~bridge.runtime.logstore.StoredLogs`, read there block by block), else the arrays."""
+    return str(logs.directory) if isinstance(logs, StoredLogs) else dict(logs)
 
 
 class RecordingError(HilbridgeError, ValueError):

@@ -18,8 +18,11 @@ metadata ``run``               experiment, seed, software version, format
 metadata ``rig``               every rig parameter (``key: value`` as text)
 metadata ``result``            written at the end: status, frames recorded / sent, summary
 attachment ``rig.toml``        :meth:`bridge.rig.config.Rig.to_toml` (typed, exact)
-attachment ``logs/<node>.npz.zst``  the node's logged arrays: an ``.npz`` (``np.load``)
-                               compressed with zstd; read back bit-identical
+attachments ``logs/<node>/…``  the node's logged arrays, column by column in blocks of
+                               ≤ 4 MiB (``<column>/<k>.npy.zst``: an ``.npy`` compressed with
+                               zstd; ``index.json``: dtype, shape, rows per block); read back
+                               bit-identical, block by block (bridge/recording/format.py)
+attachments ``traffic/<node>/…``  the frames the node sent per bus and 10 ms window, the same way
 attachment ``run.json``        per-node runtime statistics, transport, wall/sim time
 attachment ``summary.json``    the run's summary (what ``hilbridge run`` printed)
 attachment ``hilbridge.dbc``   the harness as a DBC (McapRecorder)
@@ -62,7 +65,6 @@ import sys
 import threading
 import time
 import warnings
-import zipfile
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -70,7 +72,6 @@ from typing import IO, TYPE_CHECKING, Any
 
 import can
 import numpy as np
-import numpy.typing as npt
 import orjson
 import zstandard
 from mcap._chunk_builder import ChunkBuilder
@@ -78,15 +79,19 @@ from mcap.records import Message, MessageIndex
 
 from bridge.provenance import __version__
 from bridge.recording.format import (
+    BLOCK_INDEX,
+    BLOCK_SUFFIX,
+    LOG_BLOCKS_FORMAT,
     LOGS_PREFIX,
-    LOGS_SUFFIX,
     NOTE_SCHEMA,
     NOTE_SCHEMA_NAME,
     NOTE_TOPIC,
     RUN_FORMAT,
     SIGNAL_BLOCK_SCHEMA_PREFIX,
     TIME_ORIGINS,
+    TRAFFIC_PREFIX,
     RecordingError,
+    log_source,
     note_level,
 )
 from bridge.recording.live import (
@@ -107,6 +112,7 @@ from bridge.recording.mcap_io import (
     McapRecorder,
 )
 from bridge.rig.config import Rig
+from bridge.runtime.logstore import StoredLogs, column
 from bridge.runtime.results import json_text
 from protocols.busload import frame_time_s
 from protocols.decode import FrameDecoder
@@ -295,18 +301,25 @@ class _Stream:
                                      "offsets": [2], "itemsize": self.dlc})
 
 
-def _npz_bytes(arrays: Mapping[str, npt.NDArray[Any]], where: str) -> bytes:
-    """An ``.npz`` (what ``np.savez`` writes, fixed zip time stamps so equal logs give equal bytes)."""
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
-        for key, arr in arrays.items():
-            a = np.asanyarray(arr)
-            if a.dtype.hasobject:
-                raise RecordingError(f"{where}: log {key!r} has dtype object, which cannot be recorded exactly")
-            info = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            with zf.open(info, "w", force_zip64=True) as fh:
-                np.lib.format.write_array(fh, a, allow_pickle=False)
-    return buf.getvalue()
+def _write_log_blocks(mcap: McapRecorder, prefix: str, logs: Mapping[str, Any], where: str) -> None:
+    """A node's logs as column blocks (format.py: ``<prefix><column>/<k>.npy.zst`` and
+    ``<prefix>index.json``), each column read in blocks of about
+    :data:`bridge.runtime.logstore.BLOCK_BYTES`: bounded memory for a run of any length."""
+    cctx = zstandard.ZstdCompressor(level=3, write_checksum=True)  # a damaged block is an error, not garbage
+    columns: dict[str, Any] = {}
+    for key in logs:
+        col = column(logs, key)
+        if col.dtype.hasobject:
+            raise RecordingError(f"{where}: log {key!r} has dtype object, which cannot be recorded exactly")
+        rows = []
+        for k, (_, block) in enumerate(col.blocks()):
+            buf = io.BytesIO()
+            np.lib.format.write_array(buf, np.ascontiguousarray(block), allow_pickle=False)
+            mcap.add_attachment(f"{prefix}{key}/{k}{BLOCK_SUFFIX}", cctx.compress(buf.getvalue()), "application/zstd")
+            rows.append(len(block) if block.ndim else 0)
+        columns[key] = {"dtype": col.dtype.str, "shape": list(col.shape), "blocks": rows}
+    index = {"format": LOG_BLOCKS_FORMAT, "columns": columns}
+    mcap.add_attachment(f"{prefix}{BLOCK_INDEX}", json.dumps(index).encode(), "application/json")
 
 
 class RunRecorder:
@@ -458,7 +471,9 @@ class RunRecorder:
         were recorded than the nodes sent (a multi-process listener that missed some).
         """
         info = {"transport": run.transport.value, "wall_time_s": run.wall_time_s, "sim_time_s": run.sim_time_s,
-                "frames": dict(run.frames), "stats": run.stats, "logs": run.logs}
+                "frames": dict(run.frames), "stats": run.stats,
+                "logs": {n: log_source(lg) for n, lg in run.logs.items()},
+                "traffic": {n: log_source(tr) for n, tr in run.traffic.items()}}
         self._end(("finish", self._seq, self._buf, info, dict(summary) if summary is not None else None))
         sent = sum(int(v) for v in run.frames.values())
         recorded = int(self.result.get("run_frames", 0))
@@ -898,10 +913,10 @@ class _Writer:
                                                  "level": note_level(text), "message": text, "name": node,
                                                  "file": "", "line": 0, "t_s": t_ns / 1e9}, t_ns)
         mcap.flush()
-        cctx = zstandard.ZstdCompressor(level=3)
-        for node, logs in run["logs"].items():
-            blob = cctx.compress(_npz_bytes(logs, f"{self.path}: node {node}"))
-            mcap.add_attachment(f"{LOGS_PREFIX}{node}{LOGS_SUFFIX}", blob, "application/zstd")
+        for prefix, key in ((LOGS_PREFIX, "logs"), (TRAFFIC_PREFIX, "traffic")):
+            for node, source in run.get(key, {}).items():
+                logs = StoredLogs(source) if isinstance(source, str) else source
+                _write_log_blocks(mcap, f"{prefix}{node}/", logs, f"{self.path}: node {node}")
         info = {k: run[k] for k in ("transport", "wall_time_s", "sim_time_s", "frames", "stats")}
         mcap.add_attachment("run.json", json.dumps(info, default=str).encode(), "application/json")
         if summary is not None:

@@ -8,19 +8,27 @@ import sys
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from bridge.rig.hardware import Hardware, Role, load_hardware
+from bridge.runtime.logstore import keep_node_logs
 from bridge.runtime.node import NodeRuntime
 from bridge.runtime.os_rt import process_age_s
 from bridge.runtime.results import EXIT_FAULT, json_text
 from firmware_sim.base import ParamError
 
 
+def keep_logs(rt: NodeRuntime, out: Path | None) -> None:
+    """``hilbridge node --out DIR``: the node's logs go to DIR/NAME.logs and DIR/NAME.traffic as
+    it runs (bridge.runtime.logstore); without ``--out`` they are not kept at all."""
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+    keep_node_logs(rt.device, rt.traffic, out)
+
+
 def save_node_output(out: Path, rt: NodeRuntime) -> None:
-    """What ``hilbridge node --out DIR`` leaves: DIR/NAME.npz (logs) and DIR/NAME.json (stats)."""
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / f"{rt.name}.npz", **rt.device.logs())  # type: ignore[arg-type]
+    """What ``hilbridge node --out DIR`` leaves: DIR/NAME.logs/ (one ``.npy`` per logged column,
+    :func:`bridge.runtime.logstore.read_node_logs`), DIR/NAME.traffic/ and DIR/NAME.json (stats)."""
+    rt.device.logs()
+    rt.traffic.result()
     (out / f"{rt.name}.json").write_text(json_text(rt.stats(), indent=None))
 
 
@@ -187,6 +195,7 @@ def run_realtime_node(args: argparse.Namespace, rig: Any, hardware: Hardware | N
         for d in devices:
             rts.append(RealtimeRuntime(rig.make_device(d), harness, node_buses[d], epoch_ns=epoch,
                                        cycle_ns=cycles.get(d), max_duration_s=args.max_duration, **kwargs))
+            keep_logs(rts[-1], args.out)
             warm_up(rts[-1].device)  # before 'ready': lazily built tables would cost the first cycles
         group = None
         if fabric is not None:

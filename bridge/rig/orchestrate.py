@@ -25,9 +25,8 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from bridge.rig.config import Rig
+from bridge.runtime.logstore import keep_node_logs, read_node_logs
 from bridge.runtime.node import NodeRuntime
 from bridge.runtime.results import EXIT_FAULT, Logs, RunError, RunOutput
 from bridge.runtime.schedulers import run_shared_bus
@@ -166,12 +165,15 @@ def _run_in_process(rig: Rig, progress: Callable[[float], None] | None,
     }
     t0 = time.perf_counter()
     sent_only = _sent_only(on_frame)  # record each frame once, when its producer sends it
+    # the logs go to disk as the devices run; the directory lives as long as the run's output
+    tmp = tempfile.TemporaryDirectory(prefix="hilbridge-logs-")
     try:
         for node in rig.spec.devices:
             buses = {name: shared[name] for name in rig.harness.buses_of(node)}
             rt = NodeRuntime(rig.make_device(node), rig.harness, buses,
                              input_timeout_s=rig.params.f("run.input_timeout_s"),
                              heartbeat_hz=rig.params.f("node.heartbeat_hz"), on_frame=sent_only)
+            keep_node_logs(rt.device, rt.traffic, tmp.name, owner=tmp)
             runtimes.append(rt)
             if on_node_ready is not None:
                 on_node_ready(node)
@@ -183,13 +185,18 @@ def _run_in_process(rig: Rig, progress: Callable[[float], None] | None,
                 progress(t_ns / 1e9)
 
         run_shared_bus(runtimes, list(shared.values()), rig.harness, progress=tick)
+    except BaseException:
+        tmp.cleanup()
+        raise
     finally:
         shutdown_all(shared.values())
     wall = time.perf_counter() - t0
     logs = {rt.name: rt.device.logs() for rt in runtimes}
+    traffic = {rt.name: rt.traffic.result() for rt in runtimes}
     stats = {rt.name: rt.stats() for rt in runtimes}
-    return RunOutput(Transport.DIRECT if direct else Transport.VIRTUAL, logs, stats, wall, max(rt.t_done_ns for rt in runtimes) / 1e9,
-                     frames={rt.name: rt.frames_sent for rt in runtimes})
+    return RunOutput(Transport.DIRECT if direct else Transport.VIRTUAL, logs, stats, wall,
+                     max(rt.t_done_ns for rt in runtimes) / 1e9,
+                     frames={rt.name: rt.frames_sent for rt in runtimes}, traffic=traffic)
 
 
 def _sent_only(on_frame: Callable[[str, Any, bool], None] | None) -> Callable[[str, Any, bool], None] | None:
@@ -285,16 +292,18 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             raise failure
         wall = time.perf_counter() - t0
         logs: dict[str, Logs] = {}
+        traffic: dict[str, Logs] = {}
         stats: dict[str, dict[str, Any]] = {}
-        for node in nodes:
-            with np.load(wd / f"{node}.npz") as z:
-                logs[node] = {k: z[k] for k in z.files}
+        for node in nodes:  # read from the node's directory as used; tmp lives as long as they do
+            logs[node], traffic[node] = read_node_logs(wd, node, owner=tmp)
             stats[node] = json.loads((wd / f"{node}.json").read_text())
         sim = max(float(s["t_done_s"]) for s in stats.values())
         if listener is not None:
             listener.finish(sum(int(s["frames_sent"]) for s in stats.values()))
-        return RunOutput(transport, logs, stats, wall, sim,
-                         frames={n: int(s["frames_sent"]) for n, s in stats.items()})
+        out = RunOutput(transport, logs, stats, wall, sim,
+                        frames={n: int(s["frames_sent"]) for n, s in stats.items()}, traffic=traffic)
+        tmp = None  # the output owns it now
+        return out
     finally:
         if listener is not None:
             listener.close()

@@ -52,6 +52,7 @@ import can
 import numpy as np
 import numpy.typing as npt
 
+from bridge.runtime.bounded import FAULTS_KEPT, NoteLog
 from bridge.runtime.streams import (
     INF,
     InputStore,
@@ -61,6 +62,7 @@ from bridge.runtime.streams import (
     SecondSender,
     StreamReadError,
 )
+from bridge.runtime.traffic import TrafficLog
 from bridge.transports.message import WireMessage
 from firmware_sim.base import ArrayF, Device, DeviceState, Inputs, Outputs
 from protocols.counters import unwrap
@@ -78,7 +80,6 @@ from protocols.frames import (
 from protocols.wires import EventFrame, EventKind, Harness, StreamWire
 
 log = logging.getLogger("hilbridge.node")
-TRAFFIC_WINDOW_NS = 10_000_000  # bus traffic is accounted in 10 ms windows of virtual time
 #: The boot barrier waits at least this many times this node's own start-up and the slowest peer heard.
 BOOT_SCALE = 4.0
 
@@ -175,12 +176,12 @@ class NodeRuntime(Inputs, Outputs):
         self.sent_by_bus: Counter[int] = Counter()  # id(physical bus) -> frames sent on it
         self.frames_received = 0
         #: Frames this node sent: (bus, 10 ms window of virtual time, dlc, fd, extended) -> count.
-        self.traffic: Counter[tuple[str, int, int, bool, bool]] = Counter()
+        self.traffic = TrafficLog(harness)  # bounded: the open 10 ms window in memory, the rest a log table
         self.frame_errors: list[str] = []  # the first 1000 texts
         self.frame_error_count = 0
         #: Frames with this node's own IDs, from someone else (a second sender as us), by frame name.
         self.foreign_frames: Counter[str] = Counter()
-        self.notes: list[tuple[int, str]] = []
+        self.notes = NoteLog()  # bounded: the first and the latest notes of a long session
         self.faults: list[tuple[str, Fault]] = []
         #: Events applied after their instant had passed (real time only; 0 in virtual time).
         self.late_events = 0
@@ -212,6 +213,8 @@ class NodeRuntime(Inputs, Outputs):
         # Buses that can write several frames in one go (the hub client): used per device step.
         self._batching = [x.bus for x in self.links if hasattr(x.bus, "begin_batch") and hasattr(x.bus, "end_batch")]
         self.inputs: dict[str, InputStore] = {w.name: input_store(w) for w in harness.inputs_of(self.name)}
+        for store in self.inputs.values():  # a store keeps what the device can still read from here on
+            store.done_ns = self._done_ns
         self.outputs = {
             w.name: OutStream(w, StreamCodec(w), self.buses[w.bus]) for w in harness.outputs_of(self.name)
         }
@@ -303,7 +306,7 @@ class NodeRuntime(Inputs, Outputs):
         n_frames = len(frames)
         self.frames_sent += n_frames
         self.sent_by_bus[id(o.bus)] += n_frames
-        self.traffic[(bus_name, self.t_done_ns // TRAFFIC_WINDOW_NS, o.dlc, fd, ext)] += n_frames
+        self.traffic.add(bus_name, self.t_done_ns, o.dlc, fd, ext, n_frames)
 
     def send(self, frame: str, event: Event) -> None:
         ef = self._event_frames.get(frame) or self.harness.event(frame)  # the latter raises for unknown names
@@ -325,8 +328,7 @@ class NodeRuntime(Inputs, Outputs):
         bus.send(msg)
         self.frames_sent += 1
         self.sent_by_bus[id(bus)] += 1
-        self.traffic[(bus_name, self.t_done_ns // TRAFFIC_WINDOW_NS, len(msg.data), msg.is_fd,
-                      msg.is_extended_id)] += 1
+        self.traffic.add(bus_name, self.t_done_ns, len(msg.data), msg.is_fd, msg.is_extended_id, 1)
         if self.on_frame is not None:
             self.on_frame(bus_name, msg, True)
 
@@ -420,7 +422,8 @@ class NodeRuntime(Inputs, Outputs):
             return
         if ef.kind is EventKind.FAULT:
             assert isinstance(event, Fault)
-            self.faults.append((ef.producer, event))
+            if len(self.faults) < FAULTS_KEPT:  # every fault is noted; the first ones are kept as events
+                self.faults.append((ef.producer, event))
             self.note(stamp_ns, f"fault from {ef.producer}: code 0x{int(event.code):04X} detail {event.detail}")
         if ef.name in self._my_events:
             self._event_seq += 1
@@ -861,10 +864,11 @@ class NodeRuntime(Inputs, Outputs):
         return out
 
     def frames_by_bus(self) -> dict[str, int]:
-        out: Counter[str] = Counter()
-        for k, v in self.traffic.items():
-            out[k[0]] += v
-        return dict(out)
+        return self.traffic.frames_by_bus()
+
+    def _done_ns(self) -> int:
+        """How far the device has advanced (its input stores keep what it can still read from here)."""
+        return self.t_done_ns
 
     def stats(self) -> dict[str, object]:
         return {
@@ -883,6 +887,6 @@ class NodeRuntime(Inputs, Outputs):
             "inputs": {k: s.counts() for k, s in self.inputs.items()},
             "saturated_frames": {k: o.saturated for k, o in self.outputs.items()},
             "frames_by_bus": self.frames_by_bus(),
-            "traffic": [[*k, v] for k, v in sorted(self.traffic.items())],
             "notes": [(t / 1e9, text) for t, text in self.notes],
+            "notes_dropped": self.notes.dropped,
         }

@@ -52,16 +52,14 @@ from __future__ import annotations
 import logging
 import select
 import time
-from array import array
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import can
-import numpy as np
-import numpy.typing as npt
 
+from bridge.runtime.bounded import Distribution
 from bridge.runtime.node import BusLink, NodeError, NodeRuntime, link_fds
 from bridge.runtime.os_rt import (
     RtSetup,
@@ -71,7 +69,7 @@ from bridge.runtime.os_rt import (
     set_timer_slack,
     warm_up,
 )
-from bridge.runtime.streams import ArrivalStamp, LatestValueStore, int_series
+from bridge.runtime.streams import ArrivalStamp, LatestValueStore
 from bridge.transports.reconnect import ReconnectingBus
 from firmware_sim.base import Device, DeviceState
 from protocols.frames import (
@@ -119,16 +117,6 @@ def node_number(name: str) -> int:
         return int(Node[name.upper()].value)
     except KeyError:
         return 0
-
-
-def percentiles_us(values: npt.ArrayLike) -> dict[str, float | None]:
-    """p50, p99 and max of ``values`` (ns) in µs; None for an empty series."""
-    a = np.asarray(values, dtype=np.float64)
-    if a.size == 0:
-        return {"p50": None, "p99": None, "max": None}
-    p50, p99 = np.percentile(a, [50, 99])
-    return {"p50": round(float(p50) / 1e3, 1), "p99": round(float(p99) / 1e3, 1),
-            "max": round(float(a.max()) / 1e3, 1)}
 
 
 @dataclass
@@ -200,9 +188,9 @@ class RealtimeRuntime(NodeRuntime):
         self.max_duration_ns = None if max_duration_s is None else round(max_duration_s * 1e9)
         self._clock_ns = clock_ns
         # loop measurements (ns)
-        self._jitter: array[int] = array("q")
-        self._period: array[int] = array("q")
-        self._work: array[int] = array("q")
+        self._jitter = Distribution()  # bounded (bridge.runtime.bounded): percentiles to within 0.8 %
+        self._period = Distribution()
+        self._work = Distribution()
         self.overruns = 0
         self.skipped_deadlines = 0
         self.late_start_ns = 0
@@ -550,7 +538,7 @@ class RealtimeRuntime(NodeRuntime):
             links[name] = {
                 "from": s.wire.producer,
                 "frames": s.frames,
-                "latency_us": percentiles_us(s.latencies_ns()),
+                "latency_us": s.latency.percentiles_us(),
                 "model_latency_us": round(s.wire.latency_ns / 1e3, 1),
                 "lost_samples": c.lost,
                 "lost_frames": c.lost // spf,
@@ -563,9 +551,9 @@ class RealtimeRuntime(NodeRuntime):
             "cycle_us": round(self.cycle_ns / 1e3, 3),
             "cycles": self.cycles,
             "late_start_ms": round(self.late_start_ns / 1e6, 3),
-            "period_us": percentiles_us(int_series(self._period)),
-            "jitter_us": percentiles_us(int_series(self._jitter)),
-            "work_us": percentiles_us(int_series(self._work)),
+            "period_us": self._period.percentiles_us(),
+            "jitter_us": self._jitter.percentiles_us(),
+            "work_us": self._work.percentiles_us(),
             "overruns": self.overruns,
             "skipped_deadlines": self.skipped_deadlines,
             "cpu_percent": round(100 * self.loop_cpu_s / self.loop_wall_s, 1) if self.loop_wall_s else None,

@@ -14,8 +14,9 @@ from bridge.transports.busmap import Transport
 from firmware_sim.base import ArrayF
 from protocols.errors import HilbridgeError
 
-#: One node's logs: signal name -> samples.
-Logs = dict[str, ArrayF]
+#: One node's logs: signal name -> samples (a dict in memory, or read from disk as used:
+#: bridge.runtime.logstore.StoredLogs).
+Logs = Mapping[str, ArrayF]
 
 #: Exit code of ``hilbridge run`` and ``hilbridge node`` when the run went to its end but ended
 #: in a fault (heartbeat lost, following error, failsafe trip): outputs and the summary are
@@ -29,7 +30,11 @@ class RunError(HilbridgeError, RuntimeError):
 
 @dataclass
 class RunOutput:
-    """What a run leaves: each node's logs and runtime statistics."""
+    """What a run leaves: each node's logs and runtime statistics.
+
+    ``logs`` and ``traffic`` are read from disk as they are used (a run of hours costs the
+    memory of one of seconds); the run's temporary directory goes when the last of them does.
+    """
 
     transport: Transport
     logs: dict[str, Logs]
@@ -39,6 +44,8 @@ class RunOutput:
     frames: dict[str, int] = field(default_factory=dict)
     #: About the run rather than a node (e.g. ``hub_os``: what the hub got of SCHED_FIFO in real time).
     info: dict[str, Any] = field(default_factory=dict)
+    #: The frames each node sent, per bus and 10 ms window (bridge.runtime.traffic), read as used.
+    traffic: dict[str, Logs] = field(default_factory=dict)
 
     def faults(self) -> list[str]:
         """Every fault the run ended in, in words (empty if none): see :func:`run_faults`."""

@@ -15,14 +15,18 @@ reaches into the runtime. Two stores exist:
   reads as the latest one that was (a real D/A-to-A/D wire), gaps are held over with the
   last value, late frames are dropped, and each frame's link latency is measured.
 
-Both keep ``data[0]`` as the value before the first sample (zero) and sample k at ``data[k + 1]``.
+Both keep ``data[0]`` as the value before the oldest sample held, ``first`` (zero before sample
+0), and sample k at ``data[k − first + 1]``. A store drops the samples its consumer can no
+longer read (:meth:`SampleBuffer.make_room`: those before its device's last ``t_end`` minus
+:data:`~firmware_sim.base.INPUT_LOOKBACK_NS`), so it holds about twice what can still be read,
+whatever the length of the run; a read of a dropped sample is a :class:`StreamReadError`.
 """
 
 from __future__ import annotations
 
 import logging
 import struct
-from array import array
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -30,7 +34,8 @@ import can
 import numpy as np
 import numpy.typing as npt
 
-from firmware_sim.base import ArrayF
+from bridge.runtime.bounded import Distribution
+from firmware_sim.base import INPUT_LOOKBACK_NS, ArrayF
 from protocols.counters import SampleCounter
 from protocols.errors import HilbridgeError
 from protocols.frames import StreamCodec
@@ -70,6 +75,9 @@ class InputStore(Protocol):
     n: int
     frames: int
     end_ns: int | None
+    #: how far the consumer's device has advanced (set by the runtime; the store may drop what it
+    #: can no longer read), None: keep every sample
+    done_ns: Callable[[], int] | None
 
     def receive(self, data: bytes | bytearray) -> None:
         """File one stream frame (index header + payload); raise ``FrameError`` if malformed."""
@@ -95,11 +103,14 @@ class InputStore(Protocol):
 
 
 class SampleBuffer:
-    """Samples of one wire by index: ``data[0]`` is the value before sample 0, sample k is ``data[k + 1]``.
+    """Samples of one wire by index: ``data[0]`` is the value before sample ``first``, sample k is
+    ``data[k − first + 1]`` (``first`` = 0: zero before sample 0).
 
-    Grows geometrically; ``n`` samples are held. Frames that arrive in order are kept as bytes
-    (:meth:`_push_raw`) and decoded together when a device reads (:meth:`materialize`): one
-    numpy decode per read instead of one per frame; ``n`` counts them already.
+    ``n`` samples have been received; the ones before ``first`` were dropped (:meth:`make_room`).
+    ``done_ns`` (set by the runtime) says how far the consumer's device has advanced; without it
+    every sample is kept. Frames that arrive in order are kept as bytes (:meth:`_push_raw`) and
+    decoded together when a device reads (:meth:`materialize`): one numpy decode per read
+    instead of one per frame; ``n`` counts them already.
     """
 
     def __init__(self, wire: StreamWire) -> None:
@@ -107,6 +118,8 @@ class SampleBuffer:
         self.codec = StreamCodec(wire)
         self.data: ArrayF = np.zeros((4096, len(wire.channels)))
         self.n = 0
+        self.first = 0  # oldest sample held
+        self.done_ns: Callable[[], int] | None = None  # the consumer's progress (None: keep every sample)
         self.frames = 0
         self.end_ns: int | None = None
         self.need = wire.payload_bytes
@@ -132,26 +145,54 @@ class SampleBuffer:
         self.raw = []
         body = raw[0] if len(raw) == 1 else b"".join(raw)
         n0 = self.n - k  # the held samples before these
-        if self.n + 1 > len(self.data):
-            grown = np.zeros((max(2 * len(self.data), self.n + 1), self.data.shape[1]))
-            grown[: n0 + 1] = self.data[: n0 + 1]
-            self.data = grown
+        self.make_room(n0, self.n)
+        r0 = n0 - self.first + 1
         # decode and scale straight into the store (same values as frombuffer(...) * scale)
         np.multiply(np.frombuffer(body, self.dtype).reshape(k, self.shape[1]), self.scale,
-                    out=self.data[n0 + 1 : self.n + 1])
+                    out=self.data[r0 : r0 + k])
 
-    def _reserve(self, n_total: int) -> None:
-        """Room for samples 0..n_total−1 (keeps the held ones)."""
-        if n_total + 1 > len(self.data):
-            grown = np.zeros((max(2 * len(self.data), n_total + 1), self.data.shape[1]))
-            grown[: self.n + 1] = self.data[: self.n + 1]
+    def keep_from(self) -> int:
+        """Oldest sample the consumer can still read: the one at its device's last ``t_end`` minus
+        :data:`~firmware_sim.base.INPUT_LOOKBACK_NS` (the first one held, without ``done_ns``)."""
+        if self.done_ns is None:
+            return self.first
+        return max(self.first, (self.done_ns() - INPUT_LOOKBACK_NS - self.latency_ns) // self.period_ns)
+
+    def make_room(self, held: int, total: int) -> None:
+        """Let ``data`` hold samples up to ``total`` − 1 (those up to ``held`` − 1 are in it).
+
+        When it is full, the samples before :meth:`keep_from` are dropped if that frees half
+        of it, else it doubles: it stays within about twice what the consumer can still read.
+        """
+        data = self.data
+        if total - self.first + 1 <= len(data):
+            return
+        keep = min(self.keep_from(), held)
+        shift = keep - self.first
+        if shift >= len(data) // 2:
+            live = held - self.first + 1
+            data[: live - shift] = data[shift:live]
+            self.first = keep
+        need = total - self.first + 1
+        if need > len(data):
+            live = held - self.first + 1
+            grown = np.zeros((max(2 * len(data), need), data.shape[1]))
+            grown[:live] = data[:live]
             self.data = grown
 
     def _append(self, values: ArrayF) -> None:
         k = len(values)
-        self._reserve(self.n + k)
-        self.data[self.n + 1 : self.n + k + 1] = values
+        self.make_room(self.n, self.n + k)
+        r = self.n - self.first + 1
+        self.data[r : r + k] = values
         self.n += k
+
+    def _dropped(self, row: int) -> StreamReadError:
+        """A read of sample ``row − 1 + first`` (row < 0): dropped, the consumer cannot read it any more."""
+        return StreamReadError(
+            f"device read {self.wire.name!r} sample {row + self.first - 1}, older than the oldest held "
+            f"({self.first - 1}): a device reads no earlier than {INPUT_LOOKBACK_NS} ns before its last "
+            "t_end (a device bug)")
 
     def _values(self, data: bytes | bytearray) -> ArrayF:
         """One frame's samples in wire units (volts or counts)."""
@@ -240,19 +281,25 @@ class InStream(SampleBuffer):
         # in row 0: floor((t − latency + T)/T); rows below 0 read row 0, rows past n (an ended
         # producer) the last one
         t = np.asarray(t_ns, dtype=np.int64)
-        n = self.n
+        first = self.first
+        n = self.n - first  # the last row
         if t.size <= SMALL_READ:
             shift, period = self._row_shift, self.period_ns
-            rows = [(x + shift) // period for x in t.reshape(-1).tolist()]
+            rows = [(x + shift) // period - first for x in t.reshape(-1).tolist()]
             hi = max(rows, default=0)
+            lo = min(rows, default=0)
             if hi > n and self.end_ns is None:
-                self._past_end(t, hi)
-            if hi > n or min(rows, default=0) < 0:
+                self._past_end(t, hi + first)
+            if lo < 0 and first:
+                raise self._dropped(lo)
+            if hi > n or lo < 0:
                 rows = [0 if r < 0 else n if r > n else r for r in rows]
             return self.data.take(rows, axis=0)
-        row = (t + self._row_shift) // self.period_ns
+        row = (t + self._row_shift) // self.period_ns - first
         if self.end_ns is None and int(row.max()) > n:
-            self._past_end(t, int(row.max()))
+            self._past_end(t, int(row.max()) + first)
+        if first and int(row.min()) < 0:
+            raise self._dropped(int(row.min()))
         return self.data[: n + 1].take(row, axis=0, mode="clip")
 
     def _past_end(self, t: npt.NDArray[np.int64], row: int) -> None:
@@ -269,7 +316,10 @@ class InStream(SampleBuffer):
                 raise StreamReadError(f"device read {self.wire.name!r} at t={t_ns} ns, sample {idx}, but only "
                                       f"{self.n} samples are held (device read past t_end: a device bug)")
             idx = self.n - 1
-        return self.data[max(idx, -1) + 1].copy()
+        row = max(idx, -1) + 1 - self.first
+        if row < 0:
+            raise self._dropped(row)
+        return self.data[row].copy()
 
     # -- the end -----------------------------------------------------------------------------
     def end(self, t_ns: int) -> None:
@@ -322,11 +372,6 @@ class ArrivalStamp:
     epoch_ns: int | None = None
 
 
-def int_series(a: array[int]) -> npt.NDArray[np.int64]:
-    """An ``array('q')`` of measurements as an int64 array (a view, no copy)."""
-    return np.frombuffer(a, dtype=np.int64) if len(a) else np.zeros(0, dtype=np.int64)
-
-
 class LatestValueStore(SampleBuffer):
     """Real time: one input wire's received samples, the last value held over gaps and for samples not yet received."""
 
@@ -334,7 +379,7 @@ class LatestValueStore(SampleBuffer):
         super().__init__(wire)
         self.arrival = arrival
         self.counter = SampleCounter()
-        self.latency_ns_series: array[int] = array("q")
+        self.latency = Distribution()  # ns, bounded: a session of hours costs what one of seconds does
         self.stale_reads = 0
         self.late_frames = 0  # arrived after a later frame: their samples were already held over
         self.held_samples = 0  # samples never received, held at the last value
@@ -353,7 +398,7 @@ class LatestValueStore(SampleBuffer):
         index = self.counter.accept(data[0] | (data[1] << 8), self.shape[0])
         epoch = self.arrival.epoch_ns
         if epoch is not None:
-            self.latency_ns_series.append(self.arrival.ns - epoch - index * self.period_ns)
+            self.latency.append(self.arrival.ns - epoch - index * self.period_ns)
         if index == self.n:  # the usual case: the next frame, in order
             self.frames += 1
             self._push_raw(data)
@@ -370,7 +415,7 @@ class LatestValueStore(SampleBuffer):
             return
         if index > self.n:
             gap = index - self.n
-            self._append(np.repeat(self.data[self.n][None, :], gap, axis=0))  # hold the last value
+            self._append(np.repeat(self.data[self.n - self.first][None, :], gap, axis=0))  # hold the last value
             self.held_samples += gap
         self._append(values)
 
@@ -381,11 +426,13 @@ class LatestValueStore(SampleBuffer):
         """Values of samples ``idx``: zero before the first, the latest one for those not received."""
         if self.raw:
             self.materialize()
-        n = self.n
+        n, first = self.n, self.first
         if idx.size and int(idx.max()) >= n:
             self.stale_reads += int(np.count_nonzero(idx >= n))
-        # row idx + 1 of data, clipped to [0, n]: zero before the first, the latest after it
-        return self.data[: n + 1].take(idx + 1, axis=0, mode="clip")
+        if first and idx.size and int(idx.min()) + 1 - first < 0:
+            raise self._dropped(int(idx.min()) + 1 - first)
+        # row idx + 1 − first of data, clipped to [0, n − first]: zero before the first, the latest after it
+        return self.data[: n - first + 1].take(idx + 1 - first, axis=0, mode="clip")
 
     def sample(self, t_ns: npt.ArrayLike) -> ArrayF:
         t = np.asarray(t_ns, dtype=np.int64).reshape(-1)
@@ -393,9 +440,12 @@ class LatestValueStore(SampleBuffer):
             return self.read((t - self.latency_ns) // self.period_ns)
         if self.raw:
             self.materialize()
-        n, shift, period = self.n, self._row_shift, self.period_ns
-        rows = [(x + shift) // period for x in t.tolist()]  # sample index + 1
+        first = self.first
+        n, shift, period = self.n - first, self._row_shift, self.period_ns
+        rows = [(x + shift) // period - first for x in t.tolist()]  # sample index + 1 − first
         if rows and (max(rows) > n or min(rows) < 0):
+            if first and min(rows) < 0:
+                raise self._dropped(min(rows))
             stale = sum(1 for r in rows if r > n)
             self.stale_reads += stale
             rows = [0 if r < 0 else n if r > n else r for r in rows]
@@ -408,7 +458,10 @@ class LatestValueStore(SampleBuffer):
         if idx >= self.n:
             self.stale_reads += 1
             idx = self.n - 1
-        return self.data[max(idx, -1) + 1].copy()
+        row = max(idx, -1) + 1 - self.first
+        if row < 0:
+            raise self._dropped(row)
+        return self.data[row].copy()
 
     def end(self, t_ns: int) -> None:
         self.end_ns = t_ns  # gaps are already held over
@@ -416,10 +469,6 @@ class LatestValueStore(SampleBuffer):
     def counts(self) -> dict[str, int]:
         return {"samples": self.n, "frames": self.frames, "duplicates": self.duplicates,
                 "reordered": self.reordered, "gaps_open": 0, "foreign": 0}
-
-    def latencies_ns(self) -> npt.NDArray[np.int64]:
-        """Link latency of every frame filed after the epoch: arrival − (epoch + first sample · T), ns."""
-        return int_series(self.latency_ns_series)
 
 
 #: Blocks of up to this many values (samples × channels) are encoded in plain Python: on
