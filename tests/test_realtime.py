@@ -22,6 +22,7 @@ from bridge.rig.config import Rig
 from bridge.rig.hardware import split_config
 from bridge.rig.orchestrate import node_command, run_rig
 from bridge.runtime.epoch import EpochGate, read_epoch
+from bridge.runtime.logstore import read_node_logs
 from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime
 from bridge.runtime.results import EXIT_FAULT
 from bridge.runtime.streams import ArrivalStamp, LatestValueStore
@@ -174,9 +175,9 @@ def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_
     lost = [(ts, f) for ts, f in faults if isinstance(f, Fault) and f.code == FaultCode.HEARTBEAT_LOST]
     assert lost and lost[0][1].detail == Node.DAQ.value and lost[0][1].severity == 2
     assert 0 < lost[0][0] - kill_wall_s < 2.0  # the fault frame followed the kill
-    with np.load(tmp_path / "pmac.npz") as z:
-        servo = np.stack([z["x_servo_v"], z["y_servo_v"], z["z_servo_v"]], axis=1)
-        state = z["state"]
+    z, _ = read_node_logs(tmp_path, "pmac")  # hilbridge node --out DIR: DIR/pmac.logs/
+    servo = np.stack([z["x_servo_v"], z["y_servo_v"], z["z_servo_v"]], axis=1)
+    state = z["state"]
     assert np.abs(servo[: len(servo) // 2]).max() > 0  # it was servoing
     assert np.all(servo[-1] == 0.0)  # killed axes: 0 V out
     assert state[-1] == 3  # FAULT latched (pmac _STATE_CODE)

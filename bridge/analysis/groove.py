@@ -241,6 +241,8 @@ def peak_to_mean(t_s: LogColumn, f: LogColumn, rpm: float, t_from: float, t_to: 
         np.maximum.at(peaks, rev[keep], x[keep])
         total += float(x[keep].sum())
         count += int(keep.sum())
+    if not count or total == 0.0:  # no whole revolution, or no force (the tool cut air)
+        return float("nan")
     return float(peaks.mean() / (total / count))
 
 

@@ -19,7 +19,7 @@ metadata ``rig``               every rig parameter (``key: value`` as text)
 metadata ``result``            written at the end: status, frames recorded / sent, summary
 attachment ``rig.toml``        :meth:`bridge.rig.config.Rig.to_toml` (typed, exact)
 attachments ``logs/<node>/…``  the node's logged arrays, column by column in blocks of
-                               ≤ 4 MiB (``<column>/<k>.npy.zst``: an ``.npy`` compressed with
+                               ≤ 1 MiB (``<column>/<k>.npy.zst``: an ``.npy`` compressed with
                                zstd; ``index.json``: dtype, shape, rows per block); read back
                                bit-identical, block by block (bridge/recording/format.py)
 attachments ``traffic/<node>/…``  the frames the node sent per bus and 10 ms window, the same way

@@ -155,6 +155,8 @@ class HostLink:
 
     def _start(self, name: str, target: Callable[..., None], *args: object) -> None:
         t = threading.Thread(target=target, args=args, name=name, daemon=True)
+        # a client's thread ends with its connection: a host that reconnects for hours leaves no trail
+        self._threads = [x for x in self._threads if x.is_alive()]
         self._threads.append(t)
         t.start()
 

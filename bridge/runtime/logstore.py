@@ -48,7 +48,7 @@ MANIFEST = "logs.json"
 #: so that it can be rewritten in place as the column grows.
 HEADER_BYTES = 128
 #: Rows per block when a column is read in blocks: about this many bytes per block.
-BLOCK_BYTES = 1 << 22
+BLOCK_BYTES = 1 << 20
 
 
 class LogStoreError(HilbridgeError, ValueError):

@@ -1,0 +1,134 @@
+"""Device logs in bounded chunks, on disk, read back by range: the same values as one array in memory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import firmware_sim.base as base
+from bridge.analysis.hashing import logs_hash
+from bridge.experiments.registry import experiment_rig
+from bridge.rig.orchestrate import run_rig
+from bridge.runtime.logstore import (
+    ArrayColumn,
+    DiskLogStore,
+    LogStoreError,
+    StoredLogs,
+    column,
+    row_blocks,
+    rows_between,
+    searchsorted,
+)
+from bridge.transports.busmap import Transport
+from firmware_sim.base import LogBook, MemoryLogStore
+from firmware_sim.testing import ArrayInputs, CollectOutputs
+
+
+def _run_logs(duration_s: float = 0.4) -> str:
+    rig = experiment_rig("linear-groove", compensation="deflection", duration_s=duration_s)
+    return logs_hash(run_rig(rig, Transport.DIRECT).logs)
+
+
+def test_chunk_size_cannot_change_a_logged_value(monkeypatch: pytest.MonkeyPatch) -> None:
+    reference = _run_logs()
+    monkeypatch.setattr(base, "LOG_CHUNK_BYTES", 1500)  # chunks of a few rows and blocks: every boundary
+    monkeypatch.setattr(base, "LOG_CHUNK_BLOCKS", 3)
+    assert _run_logs() == reference
+
+
+def test_a_table_holds_at_most_one_chunk_in_memory() -> None:
+    book = LogBook()
+    store = MemoryLogStore()
+    book.attach(store)
+    seen: list[int] = []
+
+    def derive(raw: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        seen.append(len(raw["t"]))
+        return {"t_s": raw["t"] * 1e-9, "f": raw["f"]}
+
+    t = book.table("x", {"t": (), "f": (3,)}, derive)
+    for k in range(20_000):
+        t.append(np.arange(k * 7, k * 7 + 7), np.full((7, 3), float(k)))
+        assert t._rows < t.chunk_rows and len(t._pending) < base.LOG_CHUNK_BLOCKS
+    logs = book.result()
+    assert max(seen) <= t.chunk_rows + 7 and len(seen) >= 9
+    assert np.array_equal(logs["t_s"], np.arange(140_000) * 1e-9)
+    assert logs["f"].shape == (140_000, 3) and logs["f"][-1, 0] == 19_999
+
+
+def test_an_empty_table_still_has_its_columns_and_shapes() -> None:
+    book = LogBook()
+    book.table("x", {"k": None, "f": (3,), "g": ()}, lambda raw: {"f_n": raw["f"], "g": raw["g"] * 2.0})
+    logs = book.result({"s": np.array([1.0])})
+    assert logs["f_n"].shape == (0, 3) and logs["g"].shape == (0,) and list(logs["s"]) == [1.0]
+
+
+def test_disk_store_round_trip_and_npy_files(tmp_path: Path) -> None:
+    store = DiskLogStore(tmp_path / "n.logs")
+    store.append("a", {"a_t_s": np.arange(5) * 0.1, "b": np.ones((5, 3))})
+    store.append("a", {"a_t_s": np.arange(5, 9) * 0.1, "b": np.zeros((4, 3))})
+    store.append("c", {"c": np.zeros(0, dtype=np.int64)})
+    logs = store.result({"static": np.array([1.0, 2.0])})
+    assert isinstance(logs, StoredLogs)
+    assert list(logs) == ["a_t_s", "b", "c", "static"]
+    assert np.array_equal(logs["a_t_s"], np.arange(9) * 0.1)
+    assert logs["b"].shape == (9, 3) and logs["b"][:5].sum() == 15 and logs["b"][5:].sum() == 0
+    assert logs["c"].dtype == np.int64 and logs["c"].shape == (0,)
+    # every column is a plain .npy, valid after every chunk
+    assert np.load(tmp_path / "n.logs" / "b.npy").shape == (9, 3)
+    assert np.load(tmp_path / "n.logs" / "a_t_s.npy", mmap_mode="r")[8] == 0.8
+    col = logs.column("b")
+    assert len(col) == 9 and np.array_equal(col.read(3, 7), logs["b"][3:7])
+    assert [s for s, _ in col.blocks(4)] == [0, 4, 8]
+    assert np.array_equal(np.concatenate([b for _, b in col.blocks(4)]), logs["b"])
+    assert logs.chunk_rows["a"] == [5, 4]
+
+
+def test_disk_store_refuses_what_it_cannot_hold(tmp_path: Path) -> None:
+    store = DiskLogStore(tmp_path / "x")
+    with pytest.raises(LogStoreError, match="different lengths"):
+        store.append("a", {"p": np.zeros(3), "q": np.zeros(4)})
+    store.append("a", {"p": np.zeros(3)})
+    with pytest.raises(LogStoreError, match="does not extend"):
+        store.append("a", {"p": np.zeros((2, 2))})
+    with pytest.raises(LogStoreError, match=r"no logs\.json"):
+        StoredLogs(tmp_path / "nothing")
+
+
+@pytest.mark.parametrize("values", [np.arange(10_000) * 0.25, np.repeat(np.arange(50.0), 200)])
+def test_searchsorted_on_disk_equals_numpys(tmp_path: Path, values: np.ndarray) -> None:
+    store = DiskLogStore(tmp_path / "s")
+    store.append("t", {"t": values})
+    disk = store.result({}).column("t")
+    mem = ArrayColumn(values)
+    for v in (-1.0, 0.0, 3.3, 24.75, 49.0, 1e9, float(values[5000])):
+        for side in ("left", "right"):
+            expect = int(np.searchsorted(values, v, side=side))  # type: ignore[call-overload]
+            assert searchsorted(disk, v, side) == searchsorted(mem, v, side) == expect
+    assert rows_between(disk, 1.0, 2.0) == (int(np.searchsorted(values, 1.0)), int(np.searchsorted(values, 2.0, "right")))
+    assert list(row_blocks(disk, 10, 35, 10)) == [(10, 20), (20, 30), (30, 35)]
+
+
+def test_a_device_alone_logs_the_same_in_memory_and_on_disk(tmp_path: Path) -> None:
+    rig = experiment_rig("linear-groove")
+
+    def run(store: base.LogStore | None) -> dict[str, np.ndarray]:
+        dev = rig.make_device("daq")
+        if store is not None:
+            dev.logbook.attach(store)
+        n = 4000
+        force = np.sin(np.arange(n) / 7.0)[:, None] * np.array([[0.1, 0.2, 0.5]])
+        inputs = ArrayInputs(rig.harness, {"force": force})
+        out = CollectOutputs()
+        for k in range(1, 40):
+            dev.advance(k * 10_000_000 // 4, inputs, out)
+        return {k: np.asarray(v) for k, v in dev.logs().items()}
+
+    mem = run(None)
+    disk = run(DiskLogStore(tmp_path / "daq.logs"))
+    assert mem.keys() == disk.keys()
+    for k in mem:
+        assert mem[k].dtype == disk[k].dtype and np.array_equal(mem[k], disk[k]), k
+    assert column(mem, "daq_t_s").read(0, 3).shape == (3,)
