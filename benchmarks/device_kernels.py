@@ -23,11 +23,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bridge.run import run_rig
-from bridge.transport import Transport
-
-from bridge.analysis import logs_hash
-from bridge.experiments import experiment_rig
+from bridge.analysis.hashing import logs_hash
+from bridge.experiments.registry import experiment_rig
+from bridge.rig.orchestrate import run_rig
+from bridge.transports.busmap import Transport
 from firmware_sim import kernels
 
 

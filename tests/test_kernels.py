@@ -73,7 +73,8 @@ CASES = {
     "runout, odd chunks": {"tool.runout_um": 14.0, "tool.flute_offset_um": 2.0},
     "three flutes, drop-out": {"tool.flutes": 3, "process.dropout_start_s": 0.1, "process.dropout_duration_s": 0.05},
     "oversample 5, log every 3rd": {"machine.oversample": 5, "machine.log_decimation": 3},
-    "no noise, deepest-pass bottom": {"loadcell.noise_rms_v": 0.0, "process.bottom_flute": "deepest"},
+    "no noise, no chip threshold, trend stiffness": {"loadcell.noise_rms_v": 0.0, "process.min_chip_um": 0.0,
+                                                      "tool.stiffness_source": "trend"},
     "saturating load cell": {"axis.z.initial_um": -400.0, "tool.runout_um": 20.0},
 }
 
