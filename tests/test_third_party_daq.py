@@ -156,14 +156,18 @@ def test_your_own_device_in_the_test_s_thread(hilbridge_rig: RigFactory) -> None
             if msg is not None and msg.arbitration_id == force.frame_id:
                 reply = daq_step(force.decode(msg.data), daq_out)
                 sensor.send(reply)
-                sent.append(max(v for k, v in daq_out.decode(reply.data).items() if k.startswith("prediction")))
+                sent += [v for k, v in daq_out.decode(reply.data).items() if k.startswith("prediction")]
     run = rig.wait()
-    assert run.summary["external"] == ["daq"] and len(sent) > 100
+    assert run.summary["external"] == ["daq"] and len(sent) > 1000
     got = run.logs["pmac"]["daq_value_um"]  # what the PMAC's A/D read on the daq_out pin
-    assert got.max() > 0.05  # the cut had begun: predictions of a force arrived
-    # it read what was sent here: up to one 16-bit count, or less where its 2273 Hz A/D missed
-    # the frames of the very largest value
-    assert 0.5 * max(sent) <= got.max() <= max(sent) + 0.0031
+    read = got[got > 0]
+    assert read.size > 10  # the cut had begun: predictions of a force arrived
+    # every value the PMAC read is one of the samples sent here, to one 16-bit count (3 nm):
+    # its 2273 Hz A/D picks samples of the 10 kHz stream, it makes up none
+    values = np.sort(np.asarray(sent))
+    i = np.clip(np.searchsorted(values, read), 1, values.size - 1)
+    nearest = np.minimum(np.abs(values[i] - read), np.abs(values[i - 1] - read))
+    assert float(nearest.max()) <= 0.0031
 
 
 #: Two emulated CANables in their own process, one per bus. The hub side of each passes only
