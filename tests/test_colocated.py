@@ -19,7 +19,7 @@ import pytest
 from bridge.cli.main import main
 from bridge.experiments.registry import experiment_rig
 from bridge.rig.hardware import parse_hardware
-from bridge.rig.orchestrate import process_groups
+from bridge.rig.orchestrate import hub_realtime, process_groups
 from bridge.runtime.colocated import LocalFabric, LocalPort
 from bridge.runtime.node import NodeError
 from bridge.runtime.realtime import RealtimeOptions
@@ -102,6 +102,7 @@ def test_run_with_an_external_daq_colocates_the_pmac_and_machine(tmp_path: Path,
                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=1.0)
     with HubServer(port=0) as hub:
+        hub_realtime(hub)  # a real-time run's hub: SCHED_FIFO where permitted, as hilbridge run gives its own
         # the external DAQ: our own emulated DAQ as a node process on the hub, on its own clock
         daq = subprocess.Popen([sys.executable, "-m", "bridge.cli", "node", "daq", "--realtime", "--heartbeat-misses",
                                 "10", *hub_map(rig.harness, "127.0.0.1", hub.port).cli_args(), "--out", str(tmp_path)],

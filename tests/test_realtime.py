@@ -20,7 +20,7 @@ import pytest
 from bridge.experiments.registry import experiment_rig
 from bridge.rig.config import Rig
 from bridge.rig.hardware import split_config
-from bridge.rig.orchestrate import node_command, run_rig
+from bridge.rig.orchestrate import hub_realtime, node_command, run_rig
 from bridge.runtime.epoch import EpochGate, read_epoch
 from bridge.runtime.logstore import read_node_logs
 from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime
@@ -146,6 +146,7 @@ def _finish(procs: dict[str, subprocess.Popen[str]], wd: Path, skip: tuple[str, 
 def test_killed_node_is_noticed_the_pmac_zeroes_its_outputs_latches_a_fault_and_says_so(tmp_path: Path) -> None:
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=4.0)
     with HubServer(port=0) as hub:
+        hub_realtime(hub)
         listener = can.Bus(interface="hilbridge", channel="control", port=hub.port)
         # 10 missed heartbeats (100 ms): on a shared 2-core machine a starved node can be silent
         # for tens of ms without having died; the default is 4 (40 ms, docs/benchmarks.md)
@@ -203,12 +204,14 @@ def test_hub_restart_mid_run_clients_reconnect_go_on_and_log_the_gap(tmp_path: P
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=2.0)
     hub = HubServer(port=0)
     port = hub.start()
+    hub_realtime(hub)
     procs, epoch = _start(rig, port, tmp_path, RealtimeOptions(heartbeat_misses=10))
     try:
         _wait_wall(epoch + 700_000_000)
         hub.stop()
         hub = HubServer(port=port)  # the same address, as a restarted daemon
         hub.start()
+        hub_realtime(hub)
         stats = _finish(procs, tmp_path)
     finally:
         hub.stop()
@@ -234,6 +237,7 @@ def test_realtime_rig_on_a_hub_at_another_loopback_address(tmp_path: Path) -> No
     machine's buses come from the config's [hardware] table (as a device on its own interfaces)."""
     rig = experiment_rig("linear-groove", compensation="deflection", duration_s=0.8)
     with HubServer(host="127.0.0.2", port=0) as hub:
+        hub_realtime(hub)
         cfg = tmp_path / "rig.toml"
         cfg.write_text("".join(f'[hardware.machine.{b}]\ninterface = "hilbridge"\nchannel = "{b}"\n'
                                f'host = "127.0.0.2"\nport = {hub.port}\n' for b in ("sensor", "control")))

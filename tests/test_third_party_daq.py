@@ -5,13 +5,17 @@ own process, no import of protocols/firmware_sim/bridge) plays the DAQ against t
 and machine, which the ``hilbridge_rig`` fixture (the hilbridge pytest plugin) brings up in real
 time with the DAQ left out: once on the rig's bus as the fixture chooses it (vcan0 if it is up,
 else a hub), once through the emulated SLCAN adapter with python-can's stock ``slcan`` interface.
-The PMAC's logs must show the predictions the stand-in sent; the recording holds its frames.
+With the DAQ external, the PMAC and the machine run co-located (one process, in-process buses,
+only the DAQ's wires on the bus: bridge/runtime/colocated.py). The PMAC's logs must show the
+predictions the stand-in sent, the recording holds its frames, and the run ends without a fault.
 """
 
 from __future__ import annotations
 
 import ast
+import contextlib
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -48,6 +52,10 @@ def _run(rig: EmulatedRig, sensor: str, control: str) -> tuple[ExperimentRun, di
     standin = subprocess.Popen([sys.executable, str(STANDIN), "--dbc", str(rig.dbc), "--sensor", sensor,
                                 "--control", control, "--out", str(out_json), "--duration-s", "120"],
                                stdout=subprocess.PIPE, stderr=err.open("w"), text=True)
+    # A real DAQ has a processor of its own; on a shared test machine the stand-in gets the next
+    # best thing where permitted, a real-time priority below the rig's (bridge.runtime.os_rt).
+    with contextlib.suppress(PermissionError, AttributeError):
+        os.sched_setscheduler(standin.pid, os.SCHED_FIFO, os.sched_param(30))
     try:
         assert standin.stdout is not None
         line = standin.stdout.readline()  # it is on the bus: its buses are open
@@ -86,6 +94,11 @@ def _check(rig: EmulatedRig, run: ExperimentRun, stats: dict) -> None:
     assert rig.recording is not None
     recorded = sum(1 for m in open_log(rig.recording) if m.arbitration_id == daq_out)
     assert recorded >= 0.9 * stats["daq_out_frames"]
+    # the emulated rest ran co-located in one process and held real time: no fault
+    assert run.summary["faults"] == []
+    for node in ("pmac", "machine"):
+        assert out.stats[node]["realtime"]["os"]["gc"]  # what the process got of SCHED_FIFO etc.
+    assert any(m.arbitration_id == rig.rig.harness.wire("force").can_id for m in open_log(rig.recording))
 
 
 @pytest.mark.slow

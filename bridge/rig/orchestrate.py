@@ -100,7 +100,7 @@ def run_rig(
     hub = HubServer(host="127.0.0.1", port=0, token=token)
     port = hub.start()
     try:
-        hub_os = _hub_realtime(hub, realtime) if realtime else None
+        hub_os = hub_realtime(hub, realtime) if realtime else None
         out = _run_processes(rig, hub_map(rig.harness, "127.0.0.1", port, token), transport, progress, workdir,
                              on_frame, **rt)
         if hub_os is not None:
@@ -110,8 +110,11 @@ def run_rig(
         hub.stop()
 
 
-def _hub_realtime(hub: Any, realtime: Any) -> dict[str, Any]:
-    """SCHED_FIFO and affinity for the hub's thread in a real-time run (where permitted); what took effect."""
+def hub_realtime(hub: Any, realtime: Any = True) -> dict[str, Any]:
+    """SCHED_FIFO and affinity for the thread of a :class:`~bridge.transports.hub.HubServer` that serves a
+    real-time run (where permitted; ``realtime``: True or the run's RealtimeOptions); what took effect.
+
+    The hub forwards every node's frames: at ordinary priority on a busy host it would delay them all."""
     from bridge.runtime.node import NodeError
     from bridge.runtime.os_rt import DEFAULT_PRIORITIES, set_rt_priority
 

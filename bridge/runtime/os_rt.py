@@ -17,16 +17,24 @@ priority was asked for explicitly (``--rt-priority``).
 
 from __future__ import annotations
 
+import copy
 import ctypes
 import gc
+import logging
 import os
 import sys
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
+
 from bridge.runtime.node import NodeError
-from firmware_sim.base import Device
+from firmware_sim.base import ArrayF, Device, Inputs, Outputs
+from protocols.frames import Event
+
+log = logging.getLogger("hilbridge.realtime")
 
 #: ``mlockall`` flags (``sys/mman.h``).
 MCL_CURRENT, MCL_FUTURE = 1, 2
@@ -52,15 +60,42 @@ def set_timer_slack(ns: int = 1000) -> bool:
         return False
 
 
-def warm_up(device: Device) -> None:
-    """Build a device's lazily computed tables now, so its first real-time cycles cost what the others do.
+class _NullPins(Inputs, Outputs):
+    """Inputs that read zero and outputs that go nowhere: for a throwaway copy of a device."""
+
+    def __init__(self, device: Device) -> None:
+        self._channels = {w.name: len(w.channels) for w in device.harness.inputs_of(device.name)}
+
+    def sample(self, wire: str, t_ns: npt.ArrayLike) -> ArrayF:
+        return np.zeros((np.asarray(t_ns).size, self._channels[wire]))
+
+    def emit(self, wire: str, values: npt.ArrayLike) -> None:
+        pass
+
+    def send(self, frame: str, event: Event) -> None:
+        pass
+
+
+def warm_up(device: Device, warm_ns: int = 5_000_000) -> None:
+    """Make the device's first real-time cycles cost what the others do.
 
     Calls ``device.warm_up()`` if the device has one (the machine builds its cutting-solution
-    columns, ~1.5 ms each on first use, for feeds up to 6x the calibration feed).
+    columns, ~1.5 ms each on first use), then runs a throwaway copy of the device for
+    ``warm_ns`` of simulated time on zero inputs, in 1 ms steps: what is compiled or loaded at
+    a device's first block (the numba kernels, ``firmware_sim.kernels``: 0.2–1 s from the
+    cache) happens here, before the epoch, not in the first cycles. The device itself is not
+    touched; a copy that cannot run on zero inputs is simply dropped.
     """
     fn = getattr(device, "warm_up", None)
     if callable(fn):
         fn()
+    try:
+        twin = copy.deepcopy(device)
+        pins = _NullPins(twin)
+        for t in range(1_000_000, warm_ns + 1, 1_000_000):
+            twin.advance(t, pins, pins)
+    except Exception:  # a warm-up must never fail a run: the real device runs regardless
+        log.debug("warm-up copy of %s did not run", device.name, exc_info=True)
 
 
 def process_age_s() -> float:

@@ -27,6 +27,7 @@ from bridge.experiments.contract import Options
 from bridge.experiments.registry import RigSettings, build_rig
 from bridge.experiments.run import ExperimentRun, run_experiment
 from bridge.rig.hardware import parse_hardware
+from bridge.rig.orchestrate import hub_realtime
 from bridge.runtime.realtime import RealtimeOptions
 from bridge.transports.busmap import Transport, vcan_reason
 from bridge.transports.hub import HubServer
@@ -114,6 +115,7 @@ class EmulatedRig:
         if self._hub is None and self.transport is Transport.HUB:
             self._hub = HubServer(host="127.0.0.1", port=0)
             self.hub_port = self._hub.start()
+            hub_realtime(self._hub)  # SCHED_FIFO where permitted, as a real-time run gives its own hub
 
     # -- the run ----------------------------------------------------------------------------------
     def run(self) -> ExperimentRun:
