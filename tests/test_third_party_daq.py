@@ -45,6 +45,14 @@ def test_the_plugin_is_installed(pytestconfig: pytest.Config) -> None:
     assert pytestconfig.pluginmanager.has_plugin("hilbridge")  # the pytest11 entry point
 
 
+def _hardware_priority(pid: int) -> None:
+    """A real DAQ (or adapter) has a processor of its own; on a shared test machine its stand-in
+    process gets the next best thing where permitted, a real-time priority below the rig's
+    (bridge.runtime.os_rt.DEFAULT_PRIORITIES)."""
+    with contextlib.suppress(PermissionError, AttributeError):
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(30))
+
+
 def _run(rig: EmulatedRig, sensor: str, control: str) -> tuple[ExperimentRun, dict]:
     """Start the stand-in on ``sensor``/``control`` (python-can bus specs), then the rig; wait for both."""
     out_json = rig.workdir / "standin.json"
@@ -52,10 +60,7 @@ def _run(rig: EmulatedRig, sensor: str, control: str) -> tuple[ExperimentRun, di
     standin = subprocess.Popen([sys.executable, str(STANDIN), "--dbc", str(rig.dbc), "--sensor", sensor,
                                 "--control", control, "--out", str(out_json), "--duration-s", "120"],
                                stdout=subprocess.PIPE, stderr=err.open("w"), text=True)
-    # A real DAQ has a processor of its own; on a shared test machine the stand-in gets the next
-    # best thing where permitted, a real-time priority below the rig's (bridge.runtime.os_rt).
-    with contextlib.suppress(PermissionError, AttributeError):
-        os.sched_setscheduler(standin.pid, os.SCHED_FIFO, os.sched_param(30))
+    _hardware_priority(standin.pid)
     try:
         assert standin.stdout is not None
         line = standin.stdout.readline()  # it is on the bus: its buses are open
@@ -126,6 +131,7 @@ def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(h
     adapters = subprocess.Popen([sys.executable, "-c", _ADAPTERS, str(rig.hub_port), str(force.can_id),
                                  ",".join(map(str, control_ids))], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, text=True)
+    _hardware_priority(adapters.pid)  # two CANables: hardware of their own on a real rig
     try:
         assert adapters.stdout is not None
         ptys = dict(adapters.stdout.readline().split()[1:] for _ in range(2))

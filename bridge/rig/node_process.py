@@ -238,6 +238,9 @@ def run_realtime_node(args: argparse.Namespace, rig: Rig, hardware: Hardware | N
             fabric.shutdown()
         shutdown_all(run_buses.values())
     code = 0
+    if group is not None:
+        for rt in rts:
+            rt.colocated = group.stats()
     for rt in rts:
         if args.out is not None:
             save_node_output(args.out, rt)

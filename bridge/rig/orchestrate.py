@@ -301,10 +301,10 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             logs[node], traffic[node] = read_node_logs(wd, node, owner=tmp)
             stats[node] = json.loads((wd / f"{node}.json").read_text())
         sim = max(float(s["t_done_s"]) for s in stats.values())
+        on_bus = {n: frames_on_the_bus(s) for n, s in stats.items()}
         if listener is not None:
-            listener.finish(sum(int(s["frames_sent"]) for s in stats.values()))
-        out = RunOutput(transport, logs, stats, wall, sim,
-                        frames={n: int(s["frames_sent"]) for n, s in stats.items()}, traffic=traffic)
+            listener.finish(sum(on_bus.values()))
+        out = RunOutput(transport, logs, stats, wall, sim, frames=on_bus, traffic=traffic)
         tmp = None  # the output owns it now
         return out
     finally:
@@ -318,6 +318,15 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             f.close()
         if tmp is not None:
             tmp.cleanup()
+
+
+def frames_on_the_bus(stats: Mapping[str, Any]) -> int:
+    """How many frames a node put on the run's bus (its statistics): all it sent, or, co-located,
+    only those that crossed to the group's interface (the rest stayed in its process)."""
+    group = (stats.get("realtime") or {}).get("colocated")
+    if group is None:
+        return int(stats["frames_sent"])
+    return int(group["frames_up_by_member"].get(stats["node"], 0))
 
 
 def process_groups(rig: Rig, hardware: Any, realtime: bool) -> list[list[str]]:

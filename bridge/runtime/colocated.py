@@ -30,7 +30,7 @@ is still what each device reads at).
 from __future__ import annotations
 
 import time
-from collections import deque
+from collections import Counter, deque
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from typing import Any
 
@@ -138,6 +138,7 @@ class LocalFabric:
             for item in harness.on_bus(name):
                 entry[1][item.can_id] = name
         self.frames_up = 0
+        self.frames_up_by: Counter[str] = Counter()  # member -> its frames that went up
         self.frames_down = 0
         self._batching = [b for b, _, _ in self._physical if hasattr(b, "begin_batch") and hasattr(b, "end_batch")]
 
@@ -160,6 +161,7 @@ class LocalFabric:
         if msg.arbitration_id in self.crossing.get(sender.bus_name, ()):
             self.uplinks[sender.bus_name].send(msg)
             self.frames_up += 1
+            self.frames_up_by[sender.owner] += 1
 
     def pump(self) -> int:
         """Hand every frame waiting on the uplinks to the members on its bus; the count."""
@@ -205,7 +207,8 @@ class LocalFabric:
 
     def stats(self) -> dict[str, Any]:
         return {"members": list(self.members), "uplinks": {n: b.channel_info for n, b in self.uplinks.items()},
-                "frames_up": self.frames_up, "frames_down": self.frames_down,
+                "frames_up": self.frames_up, "frames_up_by_member": dict(self.frames_up_by),
+                "frames_down": self.frames_down,
                 "port_overflows": sum(p.overflowed for ps in self.ports.values() for p in ps)}
 
 

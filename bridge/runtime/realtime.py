@@ -216,6 +216,8 @@ class RealtimeRuntime(NodeRuntime):
         self.loop_wall_s = 0.0
         #: What the process got of Linux's real-time facilities (set by the node process), reported.
         self.os_setup: RtSetup | None = None
+        #: The group's figures when this node ran co-located (bridge.runtime.colocated), reported.
+        self.colocated: dict[str, Any] | None = None
         self._cycle_batching = [x.bus for x in self.links if isinstance(x.bus, ReconnectingBus)
                                 or (hasattr(x.bus, "begin_batch") and hasattr(x.bus, "end_batch"))]
 
@@ -570,6 +572,7 @@ class RealtimeRuntime(NodeRuntime):
             "outages": list(self.outages),
             "stop_reason": self.stop_reason,
             "os": None if self.os_setup is None else self.os_setup.as_dict(),
+            "colocated": self.colocated,
         }
 
     def fault_report(self) -> list[dict[str, str]]:

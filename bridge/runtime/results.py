@@ -41,6 +41,7 @@ class RunOutput:
     stats: dict[str, dict[str, Any]]
     wall_time_s: float
     sim_time_s: float
+    #: Frames each node put on the run's bus (a co-located member: those that left its process).
     frames: dict[str, int] = field(default_factory=dict)
     #: About the run rather than a node (e.g. ``hub_os``: what the hub got of SCHED_FIFO in real time).
     info: dict[str, Any] = field(default_factory=dict)
