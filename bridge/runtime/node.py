@@ -47,6 +47,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import can
 import numpy as np
@@ -130,6 +131,10 @@ def link_fds(links: list[BusLink]) -> list[int] | None:
 class NodeRuntime(Inputs, Outputs):
     """Runs one :class:`~firmware_sim.base.Device` on python-can buses.
 
+    ``waits_for_inputs`` (class attribute): True for virtual time, where a stream frame of a
+    producer that sends us events is a promise we wait on even if we do not read the wire;
+    a runtime that never waits (real time) sets it False and is not sent such frames.
+
     Parameters
     ----------
     device : the device to run
@@ -148,6 +153,8 @@ class NodeRuntime(Inputs, Outputs):
     booted_s : wall-clock seconds this node took to start (process start to here), which the
         boot barrier scales with
     """
+
+    waits_for_inputs: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -659,9 +666,10 @@ class NodeRuntime(Inputs, Outputs):
         Handing such a frame over would only count it; a scheduler that fans frames out
         itself may skip them (:func:`bridge.runtime.schedulers.run_shared_bus`).
         """
+        promising = self._promising_wires if self.waits_for_inputs else set()
         return frozenset(
             cid for (cid, _ext), (_bus, item) in self.link_of(bus).table.items()
-            if isinstance(item, StreamWire) and item.name not in self.inputs and item.name not in self._promising_wires
+            if isinstance(item, StreamWire) and item.name not in self.inputs and item.name not in promising
             and item.producer != self.name  # our own IDs only arrive from another sender: count those
         )
 

@@ -55,7 +55,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import can
 
@@ -148,6 +148,8 @@ class RealtimeRuntime(NodeRuntime):
     clock_ns : monotonic clock in ns (injectable for tests)
     **kwargs : passed to :class:`~bridge.runtime.node.NodeRuntime` (``heartbeat_hz``, ``on_frame``, …)
     """
+
+    waits_for_inputs: ClassVar[bool] = False  # nothing waits: frames it does not read are dropped at the bus
 
     def __init__(
         self,
