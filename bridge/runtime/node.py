@@ -829,12 +829,15 @@ class NodeRuntime(Inputs, Outputs):
             self.check_timeout()
 
     def _run_selecting(self, progress: Callable[[int], None] | None) -> None:
-        """One wake-up per batch of frames: advance as far as the inputs allow, then sleep in
-        ``select`` on every bus and read each readable one once (one system call; a bus that
-        holds more is readable again at once)."""
+        """One wake-up per batch of the frames we wait for: advance as far as the inputs allow,
+        then sleep in ``select`` on the bus that carries what limits us (frames on the others
+        cannot let us move: they are read with it, or after 5 ms at the latest) and read each
+        readable bus once (one system call; a bus that holds more is readable again at once)."""
         fds = link_fds(self.links)
         assert fds is not None  # internal: chosen by run()
         by_fd = dict(zip(fds, self.links, strict=True))
+        fd_of = {id(link): fd for fd, link in by_fd.items()}
+        quiet = 0  # consecutive waits that timed out: then read every bus
         for link in self.links:
             self.drain(link)  # what arrived during the barrier
         while not self.finished:
@@ -847,10 +850,15 @@ class NodeRuntime(Inputs, Outputs):
                 if progress is not None:
                     progress(self.t_done_ns)
                 continue
+            _, _, bus_name = self._horizon()
+            wait_on = [fd_of[id(self._link_named(bus_name))]] if bus_name is not None and not quiet else fds
             try:
-                readable = select.select(fds, [], [], 0.005)[0]
+                readable = select.select(wait_on, [], [], 0.005)[0]
             except (OSError, ValueError):  # a bus closed under us: its recv says why
                 readable = fds
+            quiet = 0 if readable else quiet + 1
+            if readable and len(wait_on) < len(fds):
+                readable = fds  # woken by what we wait for: read what the others brought as well
             for fd in readable:
                 link = by_fd[fd]
                 read_ready = getattr(link.bus, "drain_ready", None)
