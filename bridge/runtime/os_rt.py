@@ -31,7 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from bridge.runtime.node import NodeError
-from firmware_sim.base import ArrayF, Device, Inputs, Outputs
+from firmware_sim.base import ArrayF, Device, DeviceState, DiscardLogStore, Inputs, Outputs
 from protocols.frames import Event
 
 log = logging.getLogger("hilbridge.realtime")
@@ -81,16 +81,20 @@ def warm_up(device: Device, warm_ns: int = 5_000_000) -> None:
 
     Calls ``device.warm_up()`` if the device has one (the machine builds its cutting-solution
     columns, ~1.5 ms each on first use), then runs a throwaway copy of the device for
-    ``warm_ns`` of simulated time on zero inputs, in 1 ms steps: what is compiled or loaded at
-    a device's first block (the numba kernels, ``firmware_sim.kernels``: 0.2–1 s from the
-    cache) happens here, before the epoch, not in the first cycles. The device itself is not
-    touched; a copy that cannot run on zero inputs is simply dropped.
+    ``warm_ns`` of simulated time on zero inputs, in 1 ms steps: whatever a device compiles,
+    loads or builds at its first blocks happens here, before the epoch, not in the first cycles
+    (since the numba kernels load when a device is built, ``firmware_sim.kernels``, what is left
+    is 0.1–0.5 ms of first-call costs per device here). The device itself is not touched (the
+    copy logs nowhere); a copy that cannot run on zero inputs is simply dropped.
     """
     fn = getattr(device, "warm_up", None)
     if callable(fn):
         fn()
     try:
-        twin = copy.deepcopy(device)
+        # the twin's logs go nowhere: its log book gets a store that drops them (not a copy of
+        # the device's, which may be files on disk)
+        twin = copy.deepcopy(device, {id(device.logbook.store): DiscardLogStore()})
+        twin.state = DeviceState.RUNNING  # the path of a running device
         pins = _NullPins(twin)
         for t in range(1_000_000, warm_ns + 1, 1_000_000):
             twin.advance(t, pins, pins)
