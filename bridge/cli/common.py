@@ -84,7 +84,8 @@ def add_node_args(p: argparse.ArgumentParser) -> None:
                    help="cycle period (default: the shortest frame period of the device's outputs); NODE=US for "
                         "one of several co-located devices, repeatable")
     g.add_argument("--spin-us", type=float, default=None, metavar="US",
-                   help="spin on the clock this long before each deadline instead of sleeping (default 50)")
+                   help="spin on the clock this long before each deadline instead of sleeping (default 50; 10 under "
+                        "SCHED_FIFO)")
     g.add_argument("--heartbeat-misses", type=int, default=None, metavar="N",
                    help="heartbeat periods of silence after which a peer is lost (default 4)")
     g.add_argument("--max-duration", type=float, default=None, metavar="S",
@@ -113,7 +114,7 @@ def add_run_args(r: argparse.ArgumentParser) -> None:
                         "maps devices to interfaces or to 'external' (docs/real-hardware.md)")
     g.add_argument("--cycle-us", action="append", default=[], metavar="NODE=US",
                    help="cycle period of one node (default: the shortest frame period of its outputs), repeatable")
-    g.add_argument("--spin-us", type=float, default=None, metavar="US", help="spin before each deadline (default 50)")
+    g.add_argument("--spin-us", type=float, default=None, metavar="US", help="spin before each deadline (default 50; 10 under SCHED_FIFO)")
     g.add_argument("--heartbeat-misses", type=int, default=None, metavar="N",
                    help="heartbeat periods of silence after which a peer is lost (default 4)")
     g.add_argument("--faults", action="append", default=[], metavar="NODE=SPEC",

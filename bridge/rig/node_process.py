@@ -121,7 +121,12 @@ def run_realtime_node(args: argparse.Namespace, rig: Rig, hardware: Hardware | N
     from bridge.runtime.epoch import read_epoch
     from bridge.runtime.node import NodeError
     from bridge.runtime.os_rt import warm_up
-    from bridge.runtime.realtime import DEFAULT_SPIN_NS, RealtimeRuntime, format_realtime
+    from bridge.runtime.realtime import (
+        DEFAULT_SPIN_NS,
+        FIFO_SPIN_NS,
+        RealtimeRuntime,
+        format_realtime,
+    )
     from bridge.transports.faults import FaultSpec, FaultSpecError, FaultyBus
     from bridge.transports.virtual import shutdown_all
 
@@ -207,8 +212,12 @@ def run_realtime_node(args: argparse.Namespace, rig: Rig, hardware: Hardware | N
         print(f"{label}: {setup.describe()}", file=sys.stderr, flush=True)
         for rt in rts:
             rt.os_setup = setup
+            if spin_ns is None and setup.sched_fifo:
+                rt.spin_ns = FIFO_SPIN_NS
         if group is not None:
             group.os_setup = setup
+            if spin_ns is None and setup.sched_fifo:
+                group.spin_ns = FIFO_SPIN_NS
         if args.epoch_ns == "-":
             e = read_epoch()
             for rt in rts:

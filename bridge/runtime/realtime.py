@@ -88,6 +88,9 @@ MIN_CYCLE_NS = 1_000_000
 #: Sleep until this long before a deadline, then spin (ns): a sleep with 1 µs timer
 #: slack wakes within ~50 µs on an idle core of this VM.
 DEFAULT_SPIN_NS = 50_000
+#: The same under SCHED_FIFO, which wakes a sleeping node within ~10 µs: spinning 50 µs
+#: per cycle cost the three nodes ~25 % of a core between them (docs/benchmarks.md).
+FIFO_SPIN_NS = 10_000
 #: After a cycle that ended past the next deadline, rest this fraction of a cycle before the
 #: next one: a node that cannot keep up never holds its core for good. (A SCHED_FIFO task
 #: that did would be throttled by the kernel, sched_rt_runtime_us: every real-time task on
