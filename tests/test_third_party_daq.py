@@ -5,13 +5,17 @@ own process, no import of protocols/firmware_sim/bridge) plays the DAQ against t
 and machine, which the ``hilbridge_rig`` fixture (the hilbridge pytest plugin) brings up in real
 time with the DAQ left out: once on the rig's bus as the fixture chooses it (vcan0 if it is up,
 else a hub), once through the emulated SLCAN adapter with python-can's stock ``slcan`` interface.
-The PMAC's logs must show the predictions the stand-in sent; the recording holds its frames.
+With the DAQ external, the PMAC and the machine run co-located (one process, in-process buses,
+only the DAQ's wires on the bus: bridge/runtime/colocated.py). The PMAC's logs must show the
+predictions the stand-in sent, the recording holds its frames, and the run ends without a fault.
 """
 
 from __future__ import annotations
 
 import ast
+import contextlib
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -41,6 +45,14 @@ def test_the_plugin_is_installed(pytestconfig: pytest.Config) -> None:
     assert pytestconfig.pluginmanager.has_plugin("hilbridge")  # the pytest11 entry point
 
 
+def _hardware_priority(pid: int) -> None:
+    """A real DAQ (or adapter) has a processor of its own; on a shared test machine its stand-in
+    process gets the next best thing where permitted, a real-time priority below the rig's
+    (bridge.runtime.os_rt.DEFAULT_PRIORITIES)."""
+    with contextlib.suppress(PermissionError, AttributeError):
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(30))
+
+
 def _run(rig: EmulatedRig, sensor: str, control: str) -> tuple[ExperimentRun, dict]:
     """Start the stand-in on ``sensor``/``control`` (python-can bus specs), then the rig; wait for both."""
     out_json = rig.workdir / "standin.json"
@@ -48,6 +60,7 @@ def _run(rig: EmulatedRig, sensor: str, control: str) -> tuple[ExperimentRun, di
     standin = subprocess.Popen([sys.executable, str(STANDIN), "--dbc", str(rig.dbc), "--sensor", sensor,
                                 "--control", control, "--out", str(out_json), "--duration-s", "120"],
                                stdout=subprocess.PIPE, stderr=err.open("w"), text=True)
+    _hardware_priority(standin.pid)
     try:
         assert standin.stdout is not None
         line = standin.stdout.readline()  # it is on the bus: its buses are open
@@ -86,6 +99,11 @@ def _check(rig: EmulatedRig, run: ExperimentRun, stats: dict) -> None:
     assert rig.recording is not None
     recorded = sum(1 for m in open_log(rig.recording) if m.arbitration_id == daq_out)
     assert recorded >= 0.9 * stats["daq_out_frames"]
+    # the emulated rest ran co-located in one process and held real time: no fault
+    assert run.summary["faults"] == []
+    for node in ("pmac", "machine"):
+        assert out.stats[node]["realtime"]["os"]["gc"]  # what the process got of SCHED_FIFO etc.
+    assert any(m.arbitration_id == rig.rig.harness.wire("force").can_id for m in open_log(rig.recording))
 
 
 @pytest.mark.slow
@@ -113,6 +131,7 @@ def test_third_party_daq_through_the_slcan_adapter_with_the_stock_slcan_client(h
     adapters = subprocess.Popen([sys.executable, "-c", _ADAPTERS, str(rig.hub_port), str(force.can_id),
                                  ",".join(map(str, control_ids))], stdin=subprocess.PIPE,
                                 stdout=subprocess.PIPE, text=True)
+    _hardware_priority(adapters.pid)  # two CANables: hardware of their own on a real rig
     try:
         assert adapters.stdout is not None
         ptys = dict(adapters.stdout.readline().split()[1:] for _ in range(2))

@@ -100,7 +100,7 @@ def run_rig(
     hub = HubServer(host="127.0.0.1", port=0, token=token)
     port = hub.start()
     try:
-        hub_os = _hub_realtime(hub, realtime) if realtime else None
+        hub_os = hub_realtime(hub, realtime) if realtime else None
         out = _run_processes(rig, hub_map(rig.harness, "127.0.0.1", port, token), transport, progress, workdir,
                              on_frame, **rt)
         if hub_os is not None:
@@ -110,8 +110,11 @@ def run_rig(
         hub.stop()
 
 
-def _hub_realtime(hub: Any, realtime: Any) -> dict[str, Any]:
-    """SCHED_FIFO and affinity for the hub's thread in a real-time run (where permitted); what took effect."""
+def hub_realtime(hub: Any, realtime: Any = True) -> dict[str, Any]:
+    """SCHED_FIFO and affinity for the thread of a :class:`~bridge.transports.hub.HubServer` that serves a
+    real-time run (where permitted; ``realtime``: True or the run's RealtimeOptions); what took effect.
+
+    The hub forwards every node's frames: at ordinary priority on a busy host it would delay them all."""
     from bridge.runtime.node import NodeError
     from bridge.runtime.os_rt import DEFAULT_PRIORITIES, set_rt_priority
 
@@ -298,10 +301,10 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             logs[node], traffic[node] = read_node_logs(wd, node, owner=tmp)
             stats[node] = json.loads((wd / f"{node}.json").read_text())
         sim = max(float(s["t_done_s"]) for s in stats.values())
+        on_bus = {n: frames_on_the_bus(s) for n, s in stats.items()}
         if listener is not None:
-            listener.finish(sum(int(s["frames_sent"]) for s in stats.values()))
-        out = RunOutput(transport, logs, stats, wall, sim,
-                        frames={n: int(s["frames_sent"]) for n, s in stats.items()}, traffic=traffic)
+            listener.finish(sum(on_bus.values()))
+        out = RunOutput(transport, logs, stats, wall, sim, frames=on_bus, traffic=traffic)
         tmp = None  # the output owns it now
         return out
     finally:
@@ -315,6 +318,15 @@ def _run_processes(rig: Rig, busmap: BusMap, transport: Transport,
             f.close()
         if tmp is not None:
             tmp.cleanup()
+
+
+def frames_on_the_bus(stats: Mapping[str, Any]) -> int:
+    """How many frames a node put on the run's bus (its statistics): all it sent, or, co-located,
+    only those that crossed to the group's interface (the rest stayed in its process)."""
+    group = (stats.get("realtime") or {}).get("colocated")
+    if group is None:
+        return int(stats["frames_sent"])
+    return int(group["frames_up_by_member"].get(stats["node"], 0))
 
 
 def process_groups(rig: Rig, hardware: Any, realtime: bool) -> list[list[str]]:

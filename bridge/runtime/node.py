@@ -47,6 +47,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import can
 import numpy as np
@@ -130,6 +131,10 @@ def link_fds(links: list[BusLink]) -> list[int] | None:
 class NodeRuntime(Inputs, Outputs):
     """Runs one :class:`~firmware_sim.base.Device` on python-can buses.
 
+    ``waits_for_inputs`` (class attribute): True for virtual time, where a stream frame of a
+    producer that sends us events is a promise we wait on even if we do not read the wire;
+    a runtime that never waits (real time) sets it False and is not sent such frames.
+
     Parameters
     ----------
     device : the device to run
@@ -148,6 +153,8 @@ class NodeRuntime(Inputs, Outputs):
     booted_s : wall-clock seconds this node took to start (process start to here), which the
         boot barrier scales with
     """
+
+    waits_for_inputs: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -659,9 +666,10 @@ class NodeRuntime(Inputs, Outputs):
         Handing such a frame over would only count it; a scheduler that fans frames out
         itself may skip them (:func:`bridge.runtime.schedulers.run_shared_bus`).
         """
+        promising = self._promising_wires if self.waits_for_inputs else set()
         return frozenset(
             cid for (cid, _ext), (_bus, item) in self.link_of(bus).table.items()
-            if isinstance(item, StreamWire) and item.name not in self.inputs and item.name not in self._promising_wires
+            if isinstance(item, StreamWire) and item.name not in self.inputs and item.name not in promising
             and item.producer != self.name  # our own IDs only arrive from another sender: count those
         )
 
@@ -821,12 +829,15 @@ class NodeRuntime(Inputs, Outputs):
             self.check_timeout()
 
     def _run_selecting(self, progress: Callable[[int], None] | None) -> None:
-        """One wake-up per batch of frames: advance as far as the inputs allow, then sleep in
-        ``select`` on every bus and read each readable one once (one system call; a bus that
-        holds more is readable again at once)."""
+        """One wake-up per batch of the frames we wait for: advance as far as the inputs allow,
+        then sleep in ``select`` on the bus that carries what limits us (frames on the others
+        cannot let us move: they are read with it, or after 5 ms at the latest) and read each
+        readable bus once (one system call; a bus that holds more is readable again at once)."""
         fds = link_fds(self.links)
         assert fds is not None  # internal: chosen by run()
         by_fd = dict(zip(fds, self.links, strict=True))
+        fd_of = {id(link): fd for fd, link in by_fd.items()}
+        quiet = 0  # consecutive waits that timed out: then read every bus
         for link in self.links:
             self.drain(link)  # what arrived during the barrier
         while not self.finished:
@@ -839,10 +850,15 @@ class NodeRuntime(Inputs, Outputs):
                 if progress is not None:
                     progress(self.t_done_ns)
                 continue
+            _, _, bus_name = self._horizon()
+            wait_on = [fd_of[id(self._link_named(bus_name))]] if bus_name is not None and not quiet else fds
             try:
-                readable = select.select(fds, [], [], 0.005)[0]
+                readable = select.select(wait_on, [], [], 0.005)[0]
             except (OSError, ValueError):  # a bus closed under us: its recv says why
                 readable = fds
+            quiet = 0 if readable else quiet + 1
+            if readable and len(wait_on) < len(fds):
+                readable = fds  # woken by what we wait for: read what the others brought as well
             for fd in readable:
                 link = by_fd[fd]
                 read_ready = getattr(link.bus, "drain_ready", None)

@@ -55,7 +55,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 import can
 
@@ -88,6 +88,9 @@ MIN_CYCLE_NS = 1_000_000
 #: Sleep until this long before a deadline, then spin (ns): a sleep with 1 µs timer
 #: slack wakes within ~50 µs on an idle core of this VM.
 DEFAULT_SPIN_NS = 50_000
+#: The same under SCHED_FIFO, which wakes a sleeping node within ~10 µs: spinning 50 µs
+#: per cycle cost the three nodes ~25 % of a core between them (docs/benchmarks.md).
+FIFO_SPIN_NS = 10_000
 #: After a cycle that ended past the next deadline, rest this fraction of a cycle before the
 #: next one: a node that cannot keep up never holds its core for good. (A SCHED_FIFO task
 #: that did would be throttled by the kernel, sched_rt_runtime_us: every real-time task on
@@ -148,6 +151,8 @@ class RealtimeRuntime(NodeRuntime):
     clock_ns : monotonic clock in ns (injectable for tests)
     **kwargs : passed to :class:`~bridge.runtime.node.NodeRuntime` (``heartbeat_hz``, ``on_frame``, …)
     """
+
+    waits_for_inputs: ClassVar[bool] = False  # nothing waits: frames it does not read are dropped at the bus
 
     def __init__(
         self,
@@ -216,6 +221,8 @@ class RealtimeRuntime(NodeRuntime):
         self.loop_wall_s = 0.0
         #: What the process got of Linux's real-time facilities (set by the node process), reported.
         self.os_setup: RtSetup | None = None
+        #: The group's figures when this node ran co-located (bridge.runtime.colocated), reported.
+        self.colocated: dict[str, Any] | None = None
         self._cycle_batching = [x.bus for x in self.links if isinstance(x.bus, ReconnectingBus)
                                 or (hasattr(x.bus, "begin_batch") and hasattr(x.bus, "end_batch"))]
 
@@ -570,6 +577,7 @@ class RealtimeRuntime(NodeRuntime):
             "outages": list(self.outages),
             "stop_reason": self.stop_reason,
             "os": None if self.os_setup is None else self.os_setup.as_dict(),
+            "colocated": self.colocated,
         }
 
     def fault_report(self) -> list[dict[str, str]]:
