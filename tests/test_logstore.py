@@ -132,3 +132,17 @@ def test_a_device_alone_logs_the_same_in_memory_and_on_disk(tmp_path: Path) -> N
     for k in mem:
         assert mem[k].dtype == disk[k].dtype and np.array_equal(mem[k], disk[k]), k
     assert column(mem, "daq_t_s").read(0, 3).shape == (3,)
+
+
+def test_interpolation_in_blocks_equals_numpys(monkeypatch: pytest.MonkeyPatch) -> None:
+    import bridge.runtime.logstore as logstore
+    from bridge.analysis.correlation import interp_column
+
+    monkeypatch.setattr(logstore, "BLOCK_BYTES", 8 * 1000)  # blocks of 1000 rows: 100 block boundaries
+    rng = np.random.default_rng(0)
+    t = np.cumsum(rng.uniform(0.5, 1.5, 100_000)) * 1e-4
+    v = rng.standard_normal((t.size, 3))
+    # random instants, the samples' own instants (block boundaries among them) and both ends
+    x = np.concatenate([rng.uniform(t[0] - 1, t[-1] + 1, 5000), t[::997], t[999::1000], [t[0], t[-1]]])
+    got = interp_column(x, ArrayColumn(t), ArrayColumn(v), 2)
+    assert np.array_equal(got, np.interp(x, t, v[:, 2]))

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from bridge.runtime.logstore import LogColumn, column, row_blocks
 from firmware_sim.base import ArrayF
 from protocols.errors import HilbridgeError
 
@@ -101,24 +102,53 @@ def time_of_x(pmac: Mapping[str, ArrayF], x_mm: ArrayF) -> ArrayF:
     return np.interp(x_mm, xe_mm, t)
 
 
+def interp_column(x: ArrayF, t_s: LogColumn, values: LogColumn, channel: int | None = None) -> ArrayF:
+    """``np.interp(x, t, v)`` for a logged time column t (sorted) and its values v, read in blocks.
+
+    Bit for bit the same as on the whole arrays: np.interp's value at x depends only on the
+    two samples that bracket it, so each x is interpolated inside the block (of blocks that
+    share their boundary sample) that holds its bracket; before the first sample it is the
+    first value, after the last the last.
+    """
+    out = np.empty(x.shape)
+    bounds = list(row_blocks(t_s))
+    for k, (a, b) in enumerate(bounds):
+        b = min(b + 1, len(t_s))  # the next block's first sample closes this block's last bracket
+        t = t_s.read(a, b)
+        sel = np.ones(x.shape, dtype=bool) if k == 0 else x >= t[0]
+        if k + 1 < len(bounds):
+            sel &= x < t[-1]
+        if not sel.any():
+            continue
+        v = values.read(a, b)
+        v = v[:, channel] if channel is not None and v.ndim == 2 else v
+        out[sel] = np.interp(x[sel], t, v)
+    return out
+
+
 def resample(var: Variable, logs: Mapping[str, Mapping[str, ArrayF]], x_mm: ArrayF, t_of_x: ArrayF) -> tuple[ArrayF, ArrayF]:
-    """(values on the x grid, mask of grid points inside the variable's logged range)."""
+    """(values on the x grid, mask of grid points inside the variable's logged range).
+
+    Time series are read in blocks (:func:`interp_column`): a run of any length.
+    """
     log = logs.get(var.node, {})
     if var.column not in log:
         raise KeyError(f"{var.node} log has no {var.column!r}")
-    v = np.asarray(log[var.column], dtype=np.float64)
-    if var.channel is not None and v.ndim == 2:
-        v = v[:, var.channel]
     if var.x_key is not None:
+        v = np.asarray(log[var.column], dtype=np.float64)
+        if var.channel is not None and v.ndim == 2:
+            v = v[:, var.channel]
         xs = np.asarray(log[var.x_key], dtype=np.float64)
         inside = (x_mm >= xs[0]) & (x_mm <= xs[-1])
         return np.interp(x_mm, xs, v), inside
     assert var.time is not None  # internal: every variable has a time base or an x base
-    ts = np.asarray(log[var.time], dtype=np.float64)
-    if ts.size == 0:
+    ts = column(log, var.time)
+    n = len(ts)
+    if n == 0:
         return np.zeros_like(x_mm), np.zeros(x_mm.shape, dtype=bool)
-    inside = (t_of_x >= ts[0]) & (t_of_x <= ts[-1])
-    return np.interp(t_of_x, ts, v), inside
+    t_first, t_last = float(ts.read(0, 1)[0]), float(ts.read(n - 1, n)[0])
+    inside = (t_of_x >= t_first) & (t_of_x <= t_last)
+    return interp_column(t_of_x, ts, column(log, var.column), var.channel), inside
 
 
 def cross_correlation_table(rig: object, run_data: object, logs: Mapping[str, Mapping[str, ArrayF]],
