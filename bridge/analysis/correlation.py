@@ -32,6 +32,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import numpy.typing as npt
 
 from bridge.runtime.logstore import LogColumn, column, row_blocks
 from firmware_sim.base import ArrayF
@@ -126,7 +127,8 @@ def interp_column(x: ArrayF, t_s: LogColumn, values: LogColumn, channel: int | N
     return out
 
 
-def resample(var: Variable, logs: Mapping[str, Mapping[str, ArrayF]], x_mm: ArrayF, t_of_x: ArrayF) -> tuple[ArrayF, ArrayF]:
+def resample(var: Variable, logs: Mapping[str, Mapping[str, ArrayF]], x_mm: ArrayF,
+             t_of_x: ArrayF) -> tuple[ArrayF, npt.NDArray[np.bool_]]:
     """(values on the x grid, mask of grid points inside the variable's logged range).
 
     Time series are read in blocks (:func:`interp_column`): a run of any length.
