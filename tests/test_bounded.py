@@ -116,3 +116,16 @@ def test_distribution_percentiles_within_its_resolution() -> None:
     assert Distribution().percentiles_us() == {"p50": None, "p99": None, "max": None}
     # the histogram has a fixed size however many values it holds
     assert d._pos.size == Distribution()._pos.size
+
+
+def test_frames_after_a_gap_are_a_bounded_queue() -> None:
+    from bridge.runtime.streams import MAX_GAP_FRAMES, LostSamples
+
+    s = _store([0])
+    spf = s.shape[0]
+    s.store(0, np.ones((spf, 3)))  # then frame 1 is lost, and the later ones wait for it
+    with pytest.raises(LostSamples) as lost:
+        for k in range(2, MAX_GAP_FRAMES + 3):
+            s.store(k * spf, np.ones((spf, 3)))
+    assert (lost.value.first, lost.value.last) == (spf, 2 * spf - 1)
+    assert len(s.future) == MAX_GAP_FRAMES

@@ -55,6 +55,7 @@ import numpy.typing as npt
 from bridge.runtime.bounded import FAULTS_KEPT, NoteLog
 from bridge.runtime.streams import (
     INF,
+    MAX_GAP_FRAMES,
     InputStore,
     InStream,
     LostSamples,
@@ -398,7 +399,14 @@ class NodeRuntime(Inputs, Outputs):
             self._promise(wire.producer, wire.bus, None, wire, data)
         s = self.inputs.get(wire.name)
         if s is not None:
-            s.receive(data)
+            try:
+                s.receive(data)
+            except SecondSender as exc:
+                raise NodeError(f"{self.name}: {exc}") from None
+            except LostSamples as exc:
+                raise NodeError(f"{self.name}: wire {exc.wire!r} lost samples {exc.first} to {exc.last} on the "
+                                f"link ({MAX_GAP_FRAMES} frames after them arrived): the run cannot be "
+                                "reproduced; check the bus for dropped frames (hilbridge monitor) and rerun") from None
         elif wire.producer == self.name:
             self._own_id_from_elsewhere(wire)
 

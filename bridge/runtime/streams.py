@@ -43,6 +43,10 @@ from protocols.wires import INDEX_HEADER_BYTES, StreamWire
 
 log = logging.getLogger("hilbridge.node")
 INF = 1 << 62
+#: Frames a virtual-time store holds after a gap before it takes the gap for a loss
+#: (:class:`LostSamples` at once, not at the producer's end): a reordering link delivers the
+#: missing frame within a few, and the frames waiting for it are a queue with this bound.
+MAX_GAP_FRAMES = 4096
 #: Reads of up to this many instants compute their rows in plain Python: one servo period's
 #: reads are a few instants, where each numpy call costs more than the arithmetic.
 SMALL_READ = 16
@@ -240,7 +244,9 @@ class InStream(SampleBuffer):
             self._foreign(index, conflict=False)
             return
         if index < self.n:
-            if np.array_equal(self.data[index + 1 : index + 1 + len(values)], values):
+            row = index - self.first + 1
+            # samples dropped already (older than the consumer can read) cannot be compared
+            if row < 0 or np.array_equal(self.data[row : row + len(values)], values):
                 self.duplicates += 1
             else:
                 self._foreign(index, conflict=True)
@@ -252,6 +258,10 @@ class InStream(SampleBuffer):
                 else:
                     self._foreign(index, conflict=True)
             else:
+                if len(self.future) >= MAX_GAP_FRAMES:  # so many frames after a gap: it is a loss
+                    if self.foreign or self.conflicts:
+                        self._second_sender(self.n * self.period_ns)
+                    raise LostSamples(self.wire.name, self.n, min(self.future) - 1)
                 self.reordered += 1
                 self.future[index] = values
             return
