@@ -474,3 +474,36 @@ def test_fast_chunk_builder_writes_mcaps_own_bytes() -> None:
         return buf.getvalue()
 
     assert write(True) == write(False)
+
+
+def test_a_v1_recording_is_still_read(tmp_path: Path) -> None:
+    """Format v1 held each node's logs as one .npz and the traffic in run.json's statistics."""
+    import io
+
+    import zstandard
+
+    from bridge.analysis.groove import bus_load_series
+
+    rig = experiment_rig("linear-groove")
+    logs = {n: {"a_t_s": np.arange(5) * 0.1, "b": np.ones((5, 3)) * i} for i, n in enumerate(rig.spec.devices)}
+    stats = {n: {"node": n, "notes": [], "traffic": [["sensor", 0, 8, False, False, 7], ["sensor", 1, 8, False, False, 3],
+                                                     ["control", 1, 8, False, False, 1]]} for n in rig.spec.devices}
+    path = tmp_path / "v1.mcap"
+    rec = McapRecorder(path, metadata={"run": {"format": "hilbridge.run.v1", "experiment": "linear-groove"}})
+    rec.add_attachment("rig.toml", rig.to_toml().encode())
+    for node, arrays in logs.items():
+        buf = io.BytesIO()
+        np.savez(buf, **arrays)  # type: ignore[arg-type]
+        rec.add_attachment(f"logs/{node}.npz.zst", zstandard.ZstdCompressor().compress(buf.getvalue()))
+    info = {"transport": "virtual", "wall_time_s": 1.0, "sim_time_s": 0.5, "frames": {n: 11 for n in logs},
+            "stats": stats}
+    rec.add_attachment("run.json", json.dumps(info).encode())
+    rec.add_attachment("summary.json", json.dumps({"experiment": "linear-groove"}).encode())
+    rec.add_metadata("result", {"status": "complete"})
+    rec.stop()
+    run = load_recording(path).require_run()
+    for node, arrays in logs.items():
+        assert all(np.array_equal(run.logs[node][k], v) for k, v in arrays.items())
+    load = bus_load_series(rig, run)  # from the statistics' traffic, as a table
+    assert set(load) == {"sensor", "control"} and list(load["sensor"][0]) == [0.005, 0.015]
+    assert load["sensor"][1][0] / load["sensor"][1][1] == pytest.approx(7 / 3)  # 7 frames, then 3, per node
