@@ -146,3 +146,28 @@ def test_interpolation_in_blocks_equals_numpys(monkeypatch: pytest.MonkeyPatch) 
     x = np.concatenate([rng.uniform(t[0] - 1, t[-1] + 1, 5000), t[::997], t[999::1000], [t[0], t[-1]]])
     got = interp_column(x, ArrayColumn(t), ArrayColumn(v), 2)
     assert np.array_equal(got, np.interp(x, t, v[:, 2]))
+
+
+def test_the_groove_analysis_is_the_same_in_small_blocks(monkeypatch: pytest.MonkeyPatch) -> None:
+    import bridge.runtime.logstore as logstore
+    from bridge.analysis.correlation import cross_correlation_table
+    from bridge.analysis.groove import bus_load_series, run_data
+    from bridge.experiments.registry import EXPERIMENTS
+
+    rig = experiment_rig("linear-groove", compensation="deflection", duration_s=1.0)
+    out = run_rig(rig, Transport.DIRECT)
+    exp = EXPERIMENTS["linear-groove"]
+
+    def analysis() -> tuple[dict, list, dict]:
+        d = run_data(rig, out)
+        s = {k: v for k, v in dict(exp.summarize(rig, out)).items() if k != "wall_time_s"}
+        return s, [(r.key, r.r, r.n) for r in cross_correlation_table(rig, d, out.logs)], bus_load_series(rig, out)
+
+    whole, rows, load = analysis()
+    monkeypatch.setattr(logstore, "BLOCK_BYTES", 4096)  # hundreds of block boundaries in every column
+    exp._cached = None  # type: ignore[attr-defined]  # the experiment keeps the last run's RunData
+    small, rows2, load2 = analysis()
+    # the mean of the peak-to-mean ratio is summed block by block: equal to the last bits only
+    assert small.pop("force_peak_to_mean") == pytest.approx(whole.pop("force_peak_to_mean"), rel=1e-12)
+    assert small == whole and rows2 == rows
+    assert load2.keys() == load.keys() and all(np.array_equal(load[b][i], load2[b][i]) for b in load for i in (0, 1))

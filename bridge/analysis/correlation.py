@@ -27,7 +27,7 @@ r ≈ +1 where the thesis lists −0.9989 (its z readout was the other way round
 from __future__ import annotations
 
 import csv
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,12 +95,18 @@ def pearson(a: ArrayF, b: ArrayF) -> float:
 
 def time_of_x(pmac: Mapping[str, ArrayF], x_mm: ArrayF) -> ArrayF:
     """t(x) in s along the groove, from the PMAC's loop log (x encoder vs loop time)."""
-    from bridge.analysis.groove import groove_window
+    from bridge.analysis.groove import groove_blocks, groove_window, interp_sorted
 
     i0, i1 = groove_window(pmac)
-    t = pmac["loop_t_s"][i0:i1]
-    xe_mm = np.maximum.accumulate(pmac["x_encoder_m"][i0:i1] * 1e3)
-    return np.interp(x_mm, xe_mm, t)
+
+    def samples() -> Iterator[tuple[ArrayF, ArrayF]]:
+        top = -np.inf  # the running maximum of x so far (carried across blocks)
+        for xe, t in groove_blocks(pmac, i0, i1, "x_encoder_m", "loop_t_s"):
+            xm = np.maximum.accumulate(np.maximum(xe * 1e3, top))
+            top = float(xm[-1]) if xm.size else top
+            yield xm, t
+
+    return interp_sorted(x_mm, samples())  # the running maximum is sorted already
 
 
 def interp_column(x: ArrayF, t_s: LogColumn, values: LogColumn, channel: int | None = None) -> ArrayF:

@@ -18,7 +18,7 @@ Definitions (µm, along the groove's x):
 from __future__ import annotations
 
 from collections import defaultdict
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -122,28 +122,71 @@ def column_max(col: LogColumn, start: int = 0, stop: int | None = None) -> float
     return out
 
 
+def groove_blocks(pmac: Mapping[str, ArrayF], i0: int, i1: int, *keys: str) -> Iterator[tuple[ArrayF, ...]]:
+    """Rows ``i0`` to ``i1`` of the PMAC's loop-log columns ``keys``, block by block."""
+    cols = [column(pmac, k) for k in keys]
+    for a, b in row_blocks(cols[0], i0, i1):
+        yield tuple(c.read(a, b) for c in cols)
+
+
+def interp_sorted(x: ArrayF, samples: Iterable[tuple[ArrayF, ArrayF]]) -> ArrayF:
+    """``np.interp(x, xp[o], fp[o])``, ``o = np.argsort(xp, kind="stable")``, of samples (xp, fp)
+    given in blocks, holding only those that can bracket an ``x``.
+
+    np.interp's value at x depends only on the two sorted samples around it, so the samples
+    with ``min(x) <= xp <= max(x)`` (in their order: a stable sort keeps it among equal xp),
+    the last of those with the largest xp below and the first of those with the smallest xp
+    above give the same values bit for bit: memory of the x range, not of the run.
+    """
+    lo, hi = float(np.min(x)), float(np.max(x))
+    keep_x: list[ArrayF] = []
+    keep_f: list[ArrayF] = []
+    below: tuple[float, float] | None = None
+    above: tuple[float, float] | None = None
+    for xb, fb in samples:
+        inside = (xb >= lo) & (xb <= hi)
+        keep_x.append(xb[inside])
+        keep_f.append(fb[inside])
+        under = xb < lo
+        if under.any():
+            v = float(xb[under].max())
+            if below is None or v >= below[0]:
+                below = (v, float(fb[np.flatnonzero(xb == v)[-1]]))
+        over = xb > hi
+        if over.any():
+            v = float(xb[over].min())
+            if above is None or v < above[0]:
+                above = (v, float(fb[np.flatnonzero(xb == v)[0]]))
+    xs = np.concatenate(keep_x) if keep_x else np.zeros(0)
+    fs = np.concatenate(keep_f) if keep_f else np.zeros(0)
+    order = np.argsort(xs, kind="stable")
+    xs, fs = xs[order], fs[order]
+    if below is not None:
+        xs, fs = np.concatenate(([below[0]], xs)), np.concatenate(([below[1]], fs))
+    if above is not None:
+        xs, fs = np.concatenate((xs, [above[0]])), np.concatenate((fs, [above[1]]))
+    return np.interp(x, xs, fs)
+
+
 def run_data(rig: Rig, run: RunOutput) -> RunData:
     """The groove's profile (from the machine's surface and the PMAC's loop log) and the series
-    the report plots; every log is read by range or in blocks, never whole."""
+    the report plots; every log is read by range or in blocks, never whole (memory does not grow
+    with the run: :func:`interp_sorted` keeps only the loop-log samples inside the profile)."""
     pmac = run.logs["pmac"]
     machine = run.logs["machine"]
     i0, i1 = groove_window(pmac)
 
-    def groove(key: str) -> ArrayF:
-        return column(pmac, key).read(i0, i1)
-
-    xd_mm = groove("x_desired_m") * 1e3
-    dd_um = groove("depth_desired_m") * 1e6
     # the groove's own coordinate: where the program started it
-    x_lo, x_hi = float(xd_mm.min()), float(xd_mm.max())
+    x_lo, x_hi = np.inf, -np.inf
+    for (xd_m,) in groove_blocks(pmac, i0, i1, "x_desired_m"):
+        xd_mm = xd_m * 1e3
+        x_lo, x_hi = min(x_lo, float(xd_mm.min())), max(x_hi, float(xd_mm.max()))
     x_mm, measured = measure_profile(rig, machine, x_lo, x_hi)
-    desired = np.interp(x_mm, xd_mm, dd_um)
-    del xd_mm, dd_um
-    xe_mm = groove("x_encoder_m") * 1e3
-    ze_um = -groove("z_encoder_m") * 1e6
-    order = np.argsort(xe_mm, kind="stable")
-    enc_depth = np.interp(x_mm, xe_mm[order], ze_um[order])
-    del xe_mm, ze_um, order
+    # desired x increases along the groove: its stable sort is itself
+    desired = interp_sorted(x_mm, ((xd * 1e3, dd * 1e6)
+                                   for xd, dd in groove_blocks(pmac, i0, i1, "x_desired_m", "depth_desired_m")))
+    enc_depth = interp_sorted(x_mm, ((xe * 1e3, -ze * 1e6)
+                                     for xe, ze in groove_blocks(pmac, i0, i1, "x_encoder_m", "z_encoder_m")))
     d = RunData(x_mm, desired, measured, desired - measured, enc_depth, enc_depth - measured)
     daq = run.logs.get("daq", {})
     if "daq_t_s" in daq:
@@ -160,7 +203,8 @@ def run_data(rig: Rig, run: RunOutput) -> RunData:
     mode = str(rig.params["pmac.compensation"])
     if mode == "pmac-only":
         k_n = _pmac_k_n(rig)
-        d.max_predicted_deflection_um = float(np.max(groove("fz_filtered_n") / k_n * 1e6))
+        d.max_predicted_deflection_um = max(float(np.max(fz / k_n * 1e6))
+                                            for (fz,) in groove_blocks(pmac, i0, i1, "fz_filtered_n"))
     elif "daq_deflection_um" in daq:
         t_a, t_b = float(loop_t.read(i0, i0 + 1)[0]), float(loop_t.read(i1 - 1, i1)[0])
         j0, j1 = rows_between(column(daq, "daq_t_s"), t_a, t_b)
@@ -186,32 +230,38 @@ def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[ArrayF, ArrayF]
     """
     buses = list(rig.harness.buses)
     busy: dict[int, ArrayF] = {}
+    frame_s: dict[int, float] = {}  # seconds on the bus of a frame kind: bus, dlc, FD, extended
+
+    def seconds(kind: int) -> float:
+        if kind not in frame_s:
+            spec, dlc, fd, ext = buses[kind >> 16], (kind >> 2) & 0x3FFF, bool(kind & 2), bool(kind & 1)
+            frame_s[kind] = frame_time_s(dlc, fd=fd, extended=ext, brs=fd and spec.data_bitrate > 0,
+                                         bitrate=spec.bitrate, data_bitrate=spec.data_bitrate)
+        return frame_s[kind]
+
     for node in run.stats:
         tr = run.traffic.get(node) if run.traffic else None
         if tr is None:
             continue
         cols = {k: column(tr, k) for k in TRAFFIC_COLUMNS}
-        for start, bus in cols["bus"].blocks():
-            stop = start + len(bus)
-            win, dlc, fd, ext, count = (cols[k].read(start, stop) for k in TRAFFIC_COLUMNS[1:])
-            for b in np.unique(bus).astype(int):
-                spec = buses[b]
-                sel = bus == b
-                kinds, which = np.unique(np.stack((dlc[sel], fd[sel], ext[sel]), axis=1), axis=0, return_inverse=True)
-                t = np.array([frame_time_s(int(d), fd=bool(f), extended=bool(e), brs=bool(f) and spec.data_bitrate > 0,
-                                           bitrate=spec.bitrate, data_bitrate=spec.data_bitrate)
-                              for d, f, e in kinds])[which.reshape(-1)]
-                w = win[sel].astype(np.int64)
-                acc = busy.get(b, np.zeros(0))
+        for a, b in row_blocks(cols["bus"], rows=1 << 16):
+            bus, win, dlc, fd, ext, count = (cols[k].read(a, b).astype(np.int64) for k in TRAFFIC_COLUMNS)
+            kinds = (bus << 16) | (dlc << 2) | (fd << 1) | ext
+            u = np.unique(kinds)
+            t = np.array([seconds(int(k)) for k in u])[np.searchsorted(u, kinds)]
+            for bi in np.unique(bus).tolist():
+                sel = bus == bi
+                w = win[sel]
+                acc = busy.get(bi, np.zeros(0))
                 if w.max() >= acc.size:
                     acc = np.concatenate((acc, np.zeros(int(w.max()) + 1 - acc.size)))
-                np.add.at(acc, w, count[sel] * t)
-                busy[b] = acc
+                np.add.at(acc, w, count[sel] * t[sel])
+                busy[bi] = acc
     out: dict[str, tuple[ArrayF, ArrayF]] = {}
     w_s = TRAFFIC_WINDOW_NS / 1e9
-    for b, acc in sorted(busy.items()):
+    for bi, acc in sorted(busy.items()):
         idx = np.flatnonzero(acc)
-        out[buses[b].name] = ((idx + 0.5).astype(np.float64) * w_s, acc[idx] / w_s)
+        out[buses[bi].name] = ((idx + 0.5).astype(np.float64) * w_s, acc[idx] / w_s)
     return out
 
 
