@@ -303,8 +303,9 @@ def run_all(names: Sequence[str], seeds: Sequence[int], out: Path, workers: int,
     fp = code_fingerprint()
     results: Results = {s: {} for s in seeds}
     todo: list[tuple[str, int]] = []
-    for s in seeds:
-        for n in names:
+    # run by run, each over every seed: a run's rows are complete before the next run starts
+    for n in names:
+        for s in seeds:
             f = out / f"s{s}" / f"{n}.json"
             cached = json.loads(f.read_text()) if f.exists() else None
             if cached is not None and cached.get("fingerprint") == fp and (
