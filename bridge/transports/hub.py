@@ -236,6 +236,7 @@ class _Hub:
         self.disconnects: collections.deque[Disconnect] = collections.deque(maxlen=_DISCONNECTS_KEPT)
         self.disconnect_count = 0
         self.frames_in = 0
+        self.stopping = False
         self._id_cache: dict[bytes, bytes] = {}
         self._on_event = on_event
         # one throttle per kind of line a client can cause
@@ -271,6 +272,10 @@ class _Hub:
         """Event-loop errors (accept failures when out of file descriptors), one line a second."""
         exc = context.get("exception")
         message = str(context.get("message", "event loop error"))
+        if self.stopping:
+            # asyncio's accept retries (scheduled after EMFILE) fire on the closed listener
+            log.debug("hub: while stopping: %s: %s", message, exc)
+            return
         if "accept" in message:
             self.log_loop.log(
                 logging.WARNING,
@@ -949,6 +954,7 @@ class HubServer:
             )
 
     async def _close(self) -> None:
+        self._hub.stopping = True
         for server in self._servers:
             server.close()
         for c in list(self._hub.clients):
