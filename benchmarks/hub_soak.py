@@ -183,14 +183,14 @@ def idle_connections(port: int, n: int, stop: threading.Event, tally: Attack) ->
         s.close()
 
 
-def rig_run(port: int, duration_s: float, input_timeout_s: float, workdir: Path,
+def rig_run(port: int, duration_s: float, boot_timeout_s: float, workdir: Path,
             index: int) -> dict[str, Any]:
     summary = workdir / f"run{index}.json"
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "bridge.cli", "run", "linear-groove", "--transport", "hub",
          "--hub", f"{HOST}:{port}", "--duration", str(duration_s), "--quiet",
-         "--set", f"run.input_timeout_s={input_timeout_s:g}", "--summary", str(summary)],
+         "--set", f"run.boot_timeout_s={boot_timeout_s:g}", "--summary", str(summary)],
         capture_output=True, text=True, cwd=REPO,
         env={k: v for k, v in os.environ.items() if k != "HILBRIDGE_HUB_TOKEN"},
     )
@@ -211,9 +211,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--rig-duration", type=float, default=0.2, metavar="S", help="simulated seconds per rig run")
     p.add_argument("--idle", type=int, default=500, help="idle connections")
     p.add_argument("--flood-rate", type=float, default=20_000, help="lines per second from the flood client")
-    p.add_argument("--input-timeout", type=float, default=120.0, metavar="S",
-                   help="run.input_timeout_s of every rig run, clean or not (it also bounds the "
-                        "boot barrier: node processes start slowly on a loaded machine)")
+    p.add_argument("--boot-timeout", type=float, default=300.0, metavar="S",
+                   help="run.boot_timeout_s of every rig run, clean or not: node processes start "
+                        "slowly on a loaded machine, and the first run may compile the kernels")
     p.add_argument("--json", type=Path, help="write the results here")
     args = p.parse_args(argv)
 
@@ -233,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     samples: list[tuple[float, float]] = []
     try:
-        clean = rig_run(port, args.rig_duration, args.input_timeout, work, 0)
+        clean = rig_run(port, args.rig_duration, args.boot_timeout, work, 0)
         if clean["exit"] != 0:
             print(clean.get("stderr", ""), file=sys.stderr)
             raise SystemExit("soak: the clean run failed")
@@ -266,7 +266,7 @@ def main(argv: list[str] | None = None) -> int:
         sampler.start()
         runs: list[dict[str, Any]] = []
         while time.monotonic() < t_end:
-            run = rig_run(port, args.rig_duration, args.input_timeout, work, len(runs) + 1)
+            run = rig_run(port, args.rig_duration, args.boot_timeout, work, len(runs) + 1)
             run["t_s"] = round(time.monotonic() - t_start, 1)
             same = run.get("profile") == clean["profile"] and run.get("logs") == clean["logs"]
             run["identical"] = same

@@ -306,8 +306,9 @@ class _Client(asyncio.Protocol):
         self.bad_lines = 0
         self.paused = False
         self.holding = False
-        self.backlog: list[bytes] = []
-        self.backlog_bytes = 0
+        # one buffer, not a list of lines: what the bound counts is what the memory holds
+        # (a list of 8-byte '< echo >' replies would cost ~6x their bytes in objects)
+        self.backlog = bytearray()
         self.closing = False
         self.close_reason: str | None = None
         self._idle_timer: asyncio.TimerHandle | None = None
@@ -355,8 +356,7 @@ class _Client(asyncio.Protocol):
                 reason += f" with {len(self.rest)} bytes of an unfinished command discarded"
             self.hub.log_close.log(logging.INFO, "hub: %s (channel %r) %s", self.peer, self.channel, reason)
             self.close_reason = reason
-        self.backlog.clear()
-        self.backlog_bytes = 0
+        self.backlog = bytearray()
         self.hub._on_event()
 
     def pause_writing(self) -> None:
@@ -424,9 +424,8 @@ class _Client(asyncio.Protocol):
         ends up here whatever it is sent, frames or replies.
         """
         assert self.transport is not None
-        self.backlog.append(data)
-        self.backlog_bytes += len(data)
-        queued = self.backlog_bytes + self.transport.get_write_buffer_size()
+        self.backlog += data
+        queued = len(self.backlog) + self.transport.get_write_buffer_size()
         if queued > self.hub.queue_bytes:
             self.kick(
                 f"it stopped reading: {queued} bytes queued for it, more than --queue-bytes "
@@ -436,9 +435,7 @@ class _Client(asyncio.Protocol):
     def _flush_backlog(self) -> None:
         if self.closing or self.paused or self.holding or not self.backlog:
             return
-        data = b"".join(self.backlog)
-        self.backlog.clear()
-        self.backlog_bytes = 0
+        data, self.backlog = self.backlog, bytearray()
         assert self.transport is not None
         self.transport.write(data)
 
@@ -449,8 +446,7 @@ class _Client(asyncio.Protocol):
     def kick(self, reason: str) -> None:
         """Disconnect this client now, dropping what is queued for it, and log why (once)."""
         if self._begin_disconnect(reason, self.hub.log_drop):
-            self.backlog.clear()
-            self.backlog_bytes = 0
+            self.backlog = bytearray()
             assert self.transport is not None
             self.transport.abort()
 
@@ -492,9 +488,8 @@ class _Client(asyncio.Protocol):
     def _flush_backlog_for_close(self) -> None:
         if self.backlog and not self.paused:
             assert self.transport is not None
-            self.transport.write(b"".join(self.backlog))
-        self.backlog.clear()
-        self.backlog_bytes = 0
+            self.transport.write(self.backlog)
+        self.backlog = bytearray()
 
     # -- channel membership --------------------------------------------------------------
     def _join_raw(self) -> None:
