@@ -306,7 +306,10 @@ def main(argv: list[str] | None = None) -> int:
                         "start": round(samples[0][1], 1) if samples else None,
                         "peak": round(max(r for _, r in samples), 1) if samples else None,
                         "end": round(samples[-1][1], 1) if samples else None,
-                        "peak_per_third": peak_thirds, "bounded": bounded},
+                        "peak_per_third": peak_thirds, "bounded": bounded,
+                        "peak_per_minute": [round(max(r for t, r in samples if m * 60 <= t < (m + 1) * 60), 1)
+                                            for m in range(int(elapsed // 60) + 1)
+                                            if any(m * 60 <= t < (m + 1) * 60 for t, _ in samples)]},
         "hub_cpu_s": round(cpu, 1),
         "attacks": {k: {**vars(a), "lines_per_s": round(a.lines_sent / elapsed)}
                     for k, a in attacks.items()},
