@@ -352,6 +352,13 @@ class Device(ABC):
 LOG_CHUNK_BYTES = 1 << 20
 #: … or this many blocks (each pending block also costs ~100 B of Python objects per field).
 LOG_CHUNK_BLOCKS = 2048
+#: A real-time loop's chunks (:meth:`LogBook.defer_flushes`): a chunk is concatenated and
+#: written in the slack after a cycle, and one of 1 MiB takes 20-40 ms, 20-40 cycles of the
+#: machine; one of 16 KiB takes a few hundred µs.
+LOG_CHUNK_BYTES_REALTIME = 1 << 14
+#: A deferred table flushes at once when it holds this many chunks' rows or blocks (the
+#: bound when the loop never has slack).
+LOG_DEFERRED_CHUNKS_MAX = 8
 #: What one pending row of a table of Python floats costs, per field (a float object and
 #: its tuple slot); tables of arrays count 8 bytes per element.
 _ROW_FIELD_BYTES = 40
@@ -450,17 +457,29 @@ class LogTable:
             row_bytes = _ROW_FIELD_BYTES * len(self.fields)
         else:
             row_bytes = sum(8 * math.prod(shape) for shape in self.fields.values() if shape is not None)
-        self.chunk_rows = max(1, LOG_CHUNK_BYTES // max(1, row_bytes))
+        self.row_bytes = row_bytes
+        self.chunk_rows = max(1, book.chunk_bytes // max(1, row_bytes))
+        self.chunk_blocks = LOG_CHUNK_BLOCKS
+        self.due = False
 
     def append(self, *block: Any) -> None:
         """Append one block: one value per field, in the order of ``fields``."""
         self._pending.append(block)
         self._rows += 1 if self._row_field is None else len(block[self._row_field])
-        if self._rows >= self.chunk_rows or len(self._pending) >= LOG_CHUNK_BLOCKS:
-            self.flush()
+        if self._rows >= self.chunk_rows or len(self._pending) >= self.chunk_blocks:
+            book = self.book
+            if not book.deferred or (self._rows >= LOG_DEFERRED_CHUNKS_MAX * self.chunk_rows
+                                     or len(self._pending) >= LOG_DEFERRED_CHUNKS_MAX * self.chunk_blocks):
+                self.flush()
+            elif not self.due:
+                self.due = True
+                book.due.append(self)
 
     def flush(self) -> None:
         """Hand the pending blocks to the store now (at the end of the run, or before a reset)."""
+        if self.due:
+            self.due = False
+            self.book.due.remove(self)
         if not self._pending:
             return
         cols = self.derive(self._raw(self._pending))
@@ -489,16 +508,46 @@ class LogTable:
 
 
 class LogBook:
-    """A device's log tables and the store they go to (module docstring)."""
+    """A device's log tables and the store they go to (module docstring).
+
+    By default a table hands a chunk to the store as soon as it is full, inside the
+    device's :meth:`Device.advance`. A real-time loop calls :meth:`defer_flushes` before
+    the run: chunks are then small and a full table waits in :attr:`due` until the loop
+    calls :meth:`flush_due` in the slack after a cycle. Chunk boundaries do not change a
+    logged value (:class:`LogTable`).
+    """
 
     def __init__(self) -> None:
         self.store: LogStore = MemoryLogStore()
         self.tables: dict[str, LogTable] = {}
+        self.chunk_bytes = LOG_CHUNK_BYTES
+        self.deferred = False
+        #: full tables waiting for :meth:`flush_due`, oldest first
+        self.due: list[LogTable] = []
+
+    def defer_flushes(self, chunk_bytes: int = LOG_CHUNK_BYTES_REALTIME) -> None:
+        """From now on, chunks of about ``chunk_bytes`` and written only by :meth:`flush_due`
+        (or at once past :data:`LOG_DEFERRED_CHUNKS_MAX` chunks)."""
+        self.deferred = True
+        self.chunk_bytes = chunk_bytes
+        for t in self.tables.values():
+            t.chunk_rows = max(1, chunk_bytes // max(1, t.row_bytes))
+
+    def flush_due(self) -> bool:
+        """Write the oldest full table's chunk; False when none was due."""
+        if not self.due:
+            return False
+        self.due[0].flush()
+        return True
 
     def table(self, name: str, fields: Mapping[str, FieldShape],
               derive: Callable[[Columns], Columns] | None = None) -> LogTable:
         """Declare table ``name`` (in :meth:`Device.reset`; a table declared again starts empty)."""
         if name in self.tables:
+            old = self.tables[name]
+            if old.due:
+                old.due = False
+                self.due.remove(old)
             self.store.clear(name)
         t = LogTable(self, name, fields, derive)
         self.tables[name] = t

@@ -58,6 +58,39 @@ def test_a_table_holds_at_most_one_chunk_in_memory() -> None:
     assert logs["f"].shape == (140_000, 3) and logs["f"][-1, 0] == 19_999
 
 
+def test_deferred_flushes_wait_for_the_loop_and_stay_bounded(tmp_path: Path) -> None:
+    """A real-time loop's log book: full tables wait for flush_due (in the slack after a cycle),
+    hold at most LOG_DEFERRED_CHUNKS_MAX chunks when the loop never calls it, and give the same
+    values as the book that flushes at once."""
+    def fill(book: LogBook, flush_every: int | None) -> tuple[dict[str, np.ndarray], int]:
+        t = book.table("x", {"t": (), "f": (3,)}, lambda raw: {"t_s": raw["t"] * 1e-9, "f": raw["f"]})
+        most = 0
+        for k in range(3_000):
+            t.append(np.arange(k * 7, k * 7 + 7), np.full((7, 3), float(k)))
+            most = max(most, t._rows)
+            if flush_every and k % flush_every == 0:
+                book.flush_due()
+        return dict(book.result()), most
+
+    reference, _ = fill(LogBook(), None)
+    book = LogBook()
+    book.attach(DiskLogStore(tmp_path / "a.logs"))
+    book.defer_flushes(chunk_bytes=2_000)
+    logs, most = fill(book, flush_every=5)
+    chunk_rows = 2_000 // 32
+    assert most < chunk_rows + 5 * 7 + 7  # flushed by the loop within 5 appends of being due
+    for key in reference:
+        assert np.array_equal(np.asarray(logs[key]), reference[key])
+
+    starved = LogBook()
+    starved.defer_flushes(chunk_bytes=2_000)
+    logs, most = fill(starved, flush_every=None)
+    assert chunk_rows * 2 < most <= base.LOG_DEFERRED_CHUNKS_MAX * chunk_rows + 7  # waits, but not forever
+    assert not starved.due
+    for key in reference:
+        assert np.array_equal(np.asarray(logs[key]), reference[key])
+
+
 def test_an_empty_table_still_has_its_columns_and_shapes() -> None:
     book = LogBook()
     book.table("x", {"k": None, "f": (3,), "g": ()}, lambda raw: {"f_n": raw["f"], "g": raw["g"] * 2.0})

@@ -272,6 +272,8 @@ class RealtimeGroup:
         for n in self.nodes:
             n.os_setup = self.os_setup
             n.ignore_unread()
+            n.device.logbook.defer_flushes()
+        logbooks = [n.device.logbook for n in self.nodes]
         self._wait_until(self.epoch_ns)
         now = clock()
         for n in self.nodes:
@@ -310,6 +312,7 @@ class RealtimeGroup:
                         fabric.close(due.name)
                         active.remove(due)
                 collect_young()
+                any(book.flush_due() for book in logbooks)  # one log chunk at most, in the slack
                 if progress is not None:
                     progress(max(n.t_done_ns for n in self.nodes))
         finally:

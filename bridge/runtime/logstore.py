@@ -33,7 +33,7 @@ import struct
 from abc import abstractmethod
 from collections.abc import Iterator, Mapping
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, BinaryIO, Protocol
 
 import numpy as np
 import numpy.typing as npt
@@ -67,15 +67,20 @@ def _npy_header(dtype: np.dtype[Any], shape: tuple[int, ...]) -> bytes:
 
 
 class _ColumnWriter:
-    """One column file: rows appended at the end, the header rewritten after each append."""
+    """One column file: rows appended at the end, the header rewritten after each append.
+
+    The file stays open (unbuffered) until :meth:`close`: opening it for every chunk cost
+    more than writing the chunk, and every write reaches the file at once, so a reader sees
+    every chunk appended so far.
+    """
 
     def __init__(self, path: Path, first: npt.NDArray[Any]) -> None:
         self.path = path
         self.dtype = first.dtype
         self.tail = tuple(first.shape[1:])
         self.rows = 0
-        with path.open("wb") as f:
-            f.write(_npy_header(self.dtype, (0, *self.tail)))
+        self._file: BinaryIO | None = path.open("w+b", buffering=0)
+        self._file.write(_npy_header(self.dtype, (0, *self.tail)))
 
     def append(self, a: npt.NDArray[Any]) -> None:
         if a.dtype != self.dtype or tuple(a.shape[1:]) != self.tail:
@@ -83,12 +88,19 @@ class _ColumnWriter:
                                 f"a column of dtype {self.dtype} and rows {self.tail}")
         if not len(a):
             return
-        with self.path.open("r+b") as f:
-            f.seek(0, os.SEEK_END)
-            f.write(np.ascontiguousarray(a).tobytes())
-            self.rows += len(a)
-            f.seek(0)
-            f.write(_npy_header(self.dtype, (self.rows, *self.tail)))
+        f = self._file
+        if f is None:  # appended to after the logs were taken: reopened, and closed by the next result
+            f = self._file = self.path.open("r+b", buffering=0)
+        f.seek(0, os.SEEK_END)
+        f.write(np.ascontiguousarray(a).data)
+        self.rows += len(a)
+        f.seek(0)
+        f.write(_npy_header(self.dtype, (self.rows, *self.tail)))
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
 
 class DiskLogStore(LogStore):
@@ -128,10 +140,14 @@ class DiskLogStore(LogStore):
 
     def clear(self, table: str) -> None:
         for w in self._tables.pop(table, {}).values():
+            w.close()
             w.path.unlink(missing_ok=True)
         self._chunk_rows.pop(table, None)
 
     def result(self, static: Mapping[str, npt.NDArray[Any]]) -> StoredLogs:
+        for writers in self._tables.values():
+            for w in writers.values():
+                w.close()
         tabled = {k for t in self._tables.values() for k in t}
         for key, arr in static.items():
             if key in tabled:

@@ -518,6 +518,8 @@ class RealtimeRuntime(NodeRuntime):
         gc_mode = quiet_gc()
         if self.os_setup is not None:
             self.os_setup.gc = gc_mode
+        logbook = self.device.logbook
+        logbook.defer_flushes()
         self._wait_until(self.epoch_ns)
         self.start(clock())
         ended = False
@@ -526,6 +528,7 @@ class RealtimeRuntime(NodeRuntime):
                 self._wait_until(self.ready_ns)
                 self.cycle(clock())
                 collect_young()  # in the slack after the cycle's work, never a full pass
+                logbook.flush_due()  # likewise: one log chunk at most
                 if progress is not None:
                     progress(self.t_done_ns)
                 if self.should_stop():
