@@ -60,3 +60,23 @@ def test_run_commands_are_what_a_user_types(validate: ModuleType) -> None:
         "hilbridge run linear-groove --compensation pmac-only --set tool.radial_stiffness_n_per_m=1421000")
     assert validate.RUNS["lin_none_20krpm"].command() == (
         "hilbridge run linear-groove --duration 4 --set spindle.speed_rpm=20000 --set pmac.spindle_rpm=20000")
+
+
+@pytest.mark.parametrize("name", ["lin_defl", "sine2_defl"])
+def test_a_run_and_its_metrics_go_through_the_whole_pipeline(validate: ModuleType, name: str,
+                                                             tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """run_one on a shortened run: the summary, every metric the rows read, and the cached JSON
+    (a change in the analysis that breaks a metric fails here, not an hour into a validation)."""
+    import dataclasses
+    import json
+
+    spec = dataclasses.replace(validate.RUNS[name], duration_s=5.0)
+    monkeypatch.setitem(validate.RUNS, name, spec)
+    r = validate.run_one(name, 1, str(tmp_path), "test", True)
+    extra = r["extra"]
+    for key in ("true_peak_n", "daq_captured_n", "pmac_filtered_n", "z_ferr_max_um", "correlation",
+                "raw_grid_std_n", "x_max_error_mm"):
+        assert key in extra, key
+    assert 0.0 < extra["true_peak_n"] < 50.0 and extra["z_ferr_max_um"] >= 0.0
+    assert json.loads((tmp_path / "s1" / f"{name}.json").read_text())["summary"]["max_abs_error_um"] > 0.0
+    assert (tmp_path / "s1" / f"{name}.npz").exists()

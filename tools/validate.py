@@ -5,7 +5,8 @@
     python tools/validate.py --seeds 2 --only lin_none lin_defl
     python tools/validate.py --seeds 10 --workers 2 --out out/validation
 
-Each run goes through the same code path as ``hilbridge run … --transport virtual --seed S``;
+Each run goes through the same code path as ``hilbridge run … --transport direct --seed S`` (every
+transport gives the same logs bit for bit; this is the fastest);
 its metrics (computed here from the devices' logs) are cached per seed and run in ``--out``,
 keyed by a fingerprint of the simulator's source, so a cached result from other code is rerun.
 Every row of the document is measured at every seed and shown as the mean and the range;
@@ -233,7 +234,7 @@ def run_metrics(rig: Any, out: Any, d: Any) -> dict[str, Any]:
     # the groove's deflection per newton of captured force along x (a regression over the groove)
     core = d.desired_depth_um > 20.0
     if core.sum() > 10 and "captured" in d.forces:
-        tc, fc = d.forces["captured"]
+        tc, fc = d.forces["captured"].read()
         f_x = np.interp(time_of_x(pm, d.x_mm[core]), tc, fc)
         x["deflection_per_captured_n_um"] = float(np.polyfit(f_x, d.measured_deflection_um[core], 1)[0])
     else:
@@ -270,7 +271,7 @@ def run_one(name: str, seed: int, out_dir: str, fingerprint: str, keep_arrays: b
     rig = experiment_rig(spec.experiment, compensation=spec.compensation, values=dict(spec.values),
                          duration_s=spec.duration_s, seed=seed)
     t0 = time.perf_counter()
-    out = run_rig(rig, Transport.VIRTUAL)
+    out = run_rig(rig, Transport.DIRECT)
     summary = summarize(EXPERIMENTS[spec.experiment], rig, out)
     summary["wall_time_s"] = time.perf_counter() - t0
     d = run_data(rig, out)
@@ -707,7 +708,8 @@ def document(results: Results, write_cmd: str) -> str:
         "",
         f"Every emulator value below was measured by `{write_cmd}`: each row at seeds "
         f"{seeds[0]}–{seeds[-1]} ({n_seeds} seeds), shown as the mean and, in brackets, the range over the seeds. "
-        "Each run is the same code path as `hilbridge run … --transport virtual --seed S`; the command beside a "
+        "Each run is the same code path as `hilbridge run … --transport direct --seed S` (every transport gives the "
+        "same logs bit for bit); the command beside a "
         "row reruns it at one seed. A target is met (✅) when the mean meets it **and** at least "
         f"{quorum} of the {n_seeds} seeds do; the columns say which. Nothing below is written into the code: the "
         "multiplication factor, the errors and the sampling losses come out of the simulated force waveform, the "
