@@ -20,9 +20,9 @@ from bridge.cli.main import main
 from bridge.experiments.registry import experiment_rig
 from bridge.rig.hardware import parse_hardware
 from bridge.rig.orchestrate import hub_realtime, process_groups
-from bridge.runtime.colocated import LocalFabric, LocalPort
+from bridge.runtime.colocated import LocalFabric, LocalPort, RealtimeGroup
 from bridge.runtime.node import NodeError
-from bridge.runtime.realtime import RealtimeOptions
+from bridge.runtime.realtime import RealtimeOptions, RealtimeRuntime
 from bridge.transports.busmap import hub_map
 from bridge.transports.hub import HubServer
 from bridge.transports.message import WireMessage
@@ -64,6 +64,28 @@ def test_members_hear_each_other_in_process_and_only_crossing_frames_go_up() -> 
         fabric.shutdown()
     finally:
         for b in (*up.values(), *ext.values()):
+            b.shutdown()
+
+
+@pytest.mark.parametrize("fixed", [(), ("machine",)])
+def test_members_share_the_longest_cycle_unless_one_was_given(fixed: tuple[str, ...]) -> None:
+    """One schedule per group: the machine's own 1 ms cycle would beat against the PMAC's 1.33 ms
+    servo period in one thread; with --cycle-us it keeps what it was given."""
+    rig = experiment_rig("linear-groove")
+    h = rig.harness
+    up = {n: can.Bus(interface="virtual", channel=f"cyc-{n}-{len(fixed)}") for n in ("sensor", "control")}
+    try:
+        fabric = LocalFabric(h, ["pmac", "machine"], up)
+        rts = {d: RealtimeRuntime(rig.make_device(d), h, fabric.buses_for(d),
+                                  cycle_ns=1_000_000 if d in fixed else None) for d in ("pmac", "machine")}
+        own = {d: rt.default_cycle_ns() for d, rt in rts.items()}
+        assert own["machine"] < own["pmac"]  # 1 ms force frames vs the 752 Hz servo period
+        RealtimeGroup(list(rts.values()), fabric, h, fixed_cycles=fixed)
+        assert rts["pmac"].cycle_ns == own["pmac"]
+        assert rts["machine"].cycle_ns == (1_000_000 if fixed else own["pmac"])
+        fabric.shutdown()
+    finally:
+        for b in up.values():
             b.shutdown()
 
 

@@ -206,7 +206,8 @@ def run_realtime_node(args: argparse.Namespace, rig: Rig, hardware: Hardware | N
             warm_up(rts[-1].device)  # before 'ready': lazily built tables would cost the first cycles
         group = None
         if fabric is not None:
-            group = RealtimeGroup(rts, fabric, harness, spin_ns=DEFAULT_SPIN_NS if spin_ns is None else spin_ns)
+            group = RealtimeGroup(rts, fabric, harness, spin_ns=DEFAULT_SPIN_NS if spin_ns is None else spin_ns,
+                                  fixed_cycles=cycles)
         setup = _rt_setup(args, devices)
         setup.gc = "young generations between cycles"  # what the loop does (bridge.runtime.os_rt.quiet_gc)
         print(f"{label}: {setup.describe()}", file=sys.stderr, flush=True)

@@ -20,6 +20,12 @@ an external device share one process (``hilbridge node pmac,machine --realtime``
   The PMAC's loop so keeps its own punctuality although it shares the process; a deferred
   member's cycle starts later (its next one catches up: latest-value inputs). A member sees at once what the one before it produced; its uplink
   frames leave in one write per interface when its cycle ends.
+* the members share one cycle, the longest of their own (:meth:`RealtimeRuntime.default_cycle_ns`;
+  the PMAC's servo period in the thesis rig), unless one was given explicitly
+  (``--cycle-us``): two cycles in one thread beat against each other (a 1 ms machine cycle
+  lands on every third 1.33 ms PMAC deadline), one cycle runs the members back to back in
+  data-flow order right after the most urgent one, and every call of a device costs its fixed
+  part once per group cycle. A member's frames then leave in bursts of up to one group cycle.
 
 Each member is an ordinary :class:`~bridge.runtime.realtime.RealtimeRuntime` (its own cycle,
 latest-value inputs, heartbeat watch, statistics); the group adds only the scheduling and
@@ -223,12 +229,18 @@ class RealtimeGroup:
     """
 
     def __init__(self, nodes: Sequence[RealtimeRuntime], fabric: LocalFabric, harness: Harness, *,
-                 spin_ns: int = DEFAULT_SPIN_NS, clock_ns: Callable[[], int] = time.monotonic_ns) -> None:
+                 spin_ns: int = DEFAULT_SPIN_NS, clock_ns: Callable[[], int] = time.monotonic_ns,
+                 fixed_cycles: Iterable[str] = ()) -> None:
         if not nodes:
             raise NodeError("a co-located group needs at least one device")
         self.nodes = [n for n in dataflow_order(list(nodes), harness) if isinstance(n, RealtimeRuntime)]
         if len(self.nodes) != len(nodes):
             raise NodeError("every member of a co-located group must be a RealtimeRuntime")
+        fixed = set(fixed_cycles)
+        shared = max(n.default_cycle_ns() for n in self.nodes)
+        for n in self.nodes:
+            if n.name not in fixed:
+                n.cycle_ns = shared
         self.fabric = fabric
         self.spin_ns = spin_ns
         self._clock_ns = clock_ns
