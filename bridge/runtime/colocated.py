@@ -52,7 +52,7 @@ from bridge.runtime.os_rt import (
     set_timer_slack,
     warm_up,
 )
-from bridge.runtime.realtime import DEFAULT_SPIN_NS, RealtimeRuntime
+from bridge.runtime.realtime import DEFAULT_SPIN_NS, FLUSH_SLACK_NS, RealtimeRuntime
 from bridge.runtime.schedulers import dataflow_order
 from protocols.wires import Harness
 
@@ -324,7 +324,8 @@ class RealtimeGroup:
                         fabric.close(due.name)
                         active.remove(due)
                 collect_young()
-                any(book.flush_due() for book in logbooks)  # one log chunk at most, in the slack
+                if active and min(n.ready_ns for n in active) - clock() > FLUSH_SLACK_NS:
+                    any(book.flush_due() for book in logbooks)  # one log chunk at most, in the slack
                 if progress is not None:
                     progress(max(n.t_done_ns for n in self.nodes))
         finally:

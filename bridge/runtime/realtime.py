@@ -85,6 +85,9 @@ log = logging.getLogger("hilbridge.realtime")
 
 #: Shortest default cycle (ns): per-cycle overhead (waking, draining, numpy calls) is ~100 µs.
 MIN_CYCLE_NS = 1_000_000
+#: A log chunk (16 KiB: :data:`firmware_sim.base.LOG_CHUNK_BYTES_REALTIME`) is written after a
+#: cycle only when at least this long is left before the next one (ns); it takes ~0.1-0.3 ms.
+FLUSH_SLACK_NS = 400_000
 #: Sleep until this long before a deadline, then spin (ns): a sleep with 1 µs timer
 #: slack wakes within ~50 µs on an idle core of this VM.
 DEFAULT_SPIN_NS = 50_000
@@ -528,7 +531,8 @@ class RealtimeRuntime(NodeRuntime):
                 self._wait_until(self.ready_ns)
                 self.cycle(clock())
                 collect_young()  # in the slack after the cycle's work, never a full pass
-                logbook.flush_due()  # likewise: one log chunk at most
+                if logbook.due and self.ready_ns - clock() > FLUSH_SLACK_NS:
+                    logbook.flush_due()  # likewise: one log chunk at most, when it fits before the next cycle
                 if progress is not None:
                     progress(self.t_done_ns)
                 if self.should_stop():
