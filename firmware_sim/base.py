@@ -532,6 +532,10 @@ class LogBook:
         self.chunk_bytes = chunk_bytes
         for t in self.tables.values():
             t.chunk_rows = max(1, chunk_bytes // max(1, t.row_bytes))
+            if t.chunks_stored == 0 and not t._pending:
+                # the store makes each column now (a file per column on disk: ~0.1-0.3 ms each,
+                # 4-10 ms for a table in its first flush), not in the loop's first chunk
+                self.store.append(t.name, t.empty_columns())
 
     def flush_due(self) -> bool:
         """Write the oldest full table's chunk; False when none was due."""

@@ -15,6 +15,7 @@ from bridge.runtime.logstore import (
     ArrayColumn,
     DiskLogStore,
     LogStoreError,
+    StoredColumn,
     StoredLogs,
     column,
     row_blocks,
@@ -204,3 +205,19 @@ def test_the_groove_analysis_is_the_same_in_small_blocks(monkeypatch: pytest.Mon
     assert small.pop("force_peak_to_mean") == pytest.approx(whole.pop("force_peak_to_mean"), rel=1e-12)
     assert small == whole and rows2 == rows
     assert load2.keys() == load.keys() and all(np.array_equal(load[b][i], load2[b][i]) for b in load for i in (0, 1))
+
+
+def test_a_column_never_closed_keeps_every_complete_row(tmp_path: Path) -> None:
+    """The header gets its row count when the logs are taken; a node that dies before that
+    leaves files whose complete rows are still read (counted from the file's size)."""
+    store = DiskLogStore(tmp_path / "n.logs")
+    store.append("a", {"a_t_s": np.arange(5) * 0.1, "b": np.ones((5, 3))})
+    store.append("a", {"a_t_s": np.arange(5, 8) * 0.1, "b": np.full((3, 3), 2.0)})
+    with (tmp_path / "n.logs" / "b.npy").open("ab") as f:
+        f.write(b"\x00" * 7)  # half a row: a write the process did not finish
+    t, b = StoredColumn(tmp_path / "n.logs" / "a_t_s.npy"), StoredColumn(tmp_path / "n.logs" / "b.npy")
+    assert np.array_equal(t.read(), np.arange(8) * 0.1)
+    assert b.shape == (8, 3) and b.read()[-1].tolist() == [2.0, 2.0, 2.0]
+    logs = store.result({})  # closed: the headers hold the counts, np.load reads them
+    assert np.load(tmp_path / "n.logs" / "a_t_s.npy").shape == (8,)
+    assert np.array_equal(np.asarray(logs["a_t_s"]), np.arange(8) * 0.1)

@@ -7,8 +7,10 @@ The directory it writes is the node's logs:
 =====================  ================================================================
 ``<column>.npy``       one file per logged column (every table's, and the static arrays),
                        a plain ``.npy`` (``np.load(path, mmap_mode="r")`` opens it); a
-                       table's column grows by one chunk at a time and its header is
-                       rewritten after each, so every file is valid at every chunk
+                       table's column grows by one chunk at a time and its header gets
+                       the row count when the logs are taken (a column of a node that
+                       died keeps every complete row: :class:`StoredColumn` counts them
+                       from the file's size)
 ``logs.json``          written when the device's logs are taken (:meth:`DiskLogStore.result`):
                        format, each table's columns and chunk sizes, the static arrays
 =====================  ================================================================
@@ -67,11 +69,12 @@ def _npy_header(dtype: np.dtype[Any], shape: tuple[int, ...]) -> bytes:
 
 
 class _ColumnWriter:
-    """One column file: rows appended at the end, the header rewritten after each append.
+    """One column file: rows appended at the end; the header's row count written by :meth:`close`.
 
-    The file stays open (unbuffered) until :meth:`close`: opening it for every chunk cost
-    more than writing the chunk, and every write reaches the file at once, so a reader sees
-    every chunk appended so far.
+    The file stays open (unbuffered) until :meth:`close`, and a chunk is one ``write``: opening
+    the file and rewriting the header for every chunk cost more than writing the chunk (a
+    real-time loop writes a chunk in the slack between two cycles). Every write reaches the
+    file at once, so a reader sees every chunk appended so far.
     """
 
     def __init__(self, path: Path, first: npt.NDArray[Any]) -> None:
@@ -91,14 +94,15 @@ class _ColumnWriter:
         f = self._file
         if f is None:  # appended to after the logs were taken: reopened, and closed by the next result
             f = self._file = self.path.open("r+b", buffering=0)
-        f.seek(0, os.SEEK_END)
+            f.seek(0, os.SEEK_END)
         f.write(np.ascontiguousarray(a).data)
         self.rows += len(a)
-        f.seek(0)
-        f.write(_npy_header(self.dtype, (self.rows, *self.tail)))
 
     def close(self) -> None:
+        """Write the row count into the header and close the file."""
         if self._file is not None:
+            self._file.seek(0)
+            self._file.write(_npy_header(self.dtype, (self.rows, *self.tail)))
             self._file.close()
             self._file = None
 
@@ -177,6 +181,7 @@ class StoredColumn:
                                else np.lib.format.read_array_header_2_0)
                 shape, fortran, dtype = read_header(f)
                 self._offset = f.tell()
+                size = os.fstat(f.fileno()).st_size
         except (OSError, ValueError) as exc:
             raise LogStoreError(f"{path}: not a readable log column ({exc})") from exc
         if fortran:
@@ -184,6 +189,10 @@ class StoredColumn:
         self.shape: tuple[int, ...] = tuple(shape)
         self.dtype: np.dtype[Any] = np.dtype(dtype)
         self._row_items = math.prod(self.shape[1:])
+        row_bytes = self._row_items * self.dtype.itemsize
+        if self.shape and row_bytes and (size - self._offset) // row_bytes > self.shape[0]:
+            # a column its writer never closed (the node died): every complete row counts
+            self.shape = ((size - self._offset) // row_bytes, *self.shape[1:])
 
     def __len__(self) -> int:
         return self.shape[0] if self.shape else 1

@@ -168,6 +168,18 @@ def apply_rt_setup(priority: int | None, cpus: set[int] | None = None, *, lock_m
     otherwise every refusal is reported in :attr:`RtSetup.refused` and the node runs without it.
     """
     out = RtSetup()
+    # Memory first, at the ordinary priority: locking faults in every mapped page (~250 ms and
+    # ~330 MB for a node with numba loaded, measured), time that under SCHED_FIFO would count
+    # against the kernel's real-time budget (sched_rt_runtime_us, 95 % of each second) shared
+    # by every real-time node starting at the same moment.
+    if lock_memory and sys.platform.startswith("linux"):
+        try:
+            if int(_libc().mlockall(MCL_CURRENT | MCL_FUTURE)) == 0:
+                out.mlockall = True
+            else:
+                out.refused["mlockall"] = os.strerror(ctypes.get_errno()) + " (needs root or CAP_IPC_LOCK)"
+        except (OSError, AttributeError) as exc:
+            out.refused["mlockall"] = str(exc)
     if priority is not None:
         try:
             set_rt_priority(priority)
@@ -183,14 +195,6 @@ def apply_rt_setup(priority: int | None, cpus: set[int] | None = None, *, lock_m
             out.refused["affinity"] = f"CPUs {sorted(cpus)}: {exc.strerror or exc}"
     if hasattr(os, "sched_getaffinity"):
         out.cpus = sorted(os.sched_getaffinity(0))
-    if lock_memory and sys.platform.startswith("linux"):
-        try:
-            if int(_libc().mlockall(MCL_CURRENT | MCL_FUTURE)) == 0:
-                out.mlockall = True
-            else:
-                out.refused["mlockall"] = os.strerror(ctypes.get_errno()) + " (needs root or CAP_IPC_LOCK)"
-        except (OSError, AttributeError) as exc:
-            out.refused["mlockall"] = str(exc)
     out.timer_slack_1us = set_timer_slack()
     return out
 
