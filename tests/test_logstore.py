@@ -221,3 +221,32 @@ def test_a_column_never_closed_keeps_every_complete_row(tmp_path: Path) -> None:
     logs = store.result({})  # closed: the headers hold the counts, np.load reads them
     assert np.load(tmp_path / "n.logs" / "a_t_s.npy").shape == (8,)
     assert np.array_equal(np.asarray(logs["a_t_s"]), np.arange(8) * 0.1)
+
+
+def test_the_bus_load_series_of_a_long_run_is_bounded() -> None:
+    """A run of 4 x BUS_LOAD_POINTS windows gives at most BUS_LOAD_POINTS points per bus, each the
+    mean of the merged 10 ms windows; a short run keeps its 10 ms windows."""
+    from bridge.analysis.groove import BUS_LOAD_POINTS, bus_load_series, bus_load_windows_merged
+    from bridge.runtime.results import RunOutput
+    from bridge.runtime.traffic import TRAFFIC_COLUMNS, TRAFFIC_WINDOW_NS
+
+    rig = experiment_rig("linear-groove")
+    bus = [b.name for b in rig.harness.buses].index("sensor")
+    windows = 4 * BUS_LOAD_POINTS
+    win = np.arange(windows, dtype=np.int64)
+    count = 1 + win % 4  # 1, 2, 3, 4 frames in consecutive windows: a mean of 2.5 over four
+    table = dict(zip(TRAFFIC_COLUMNS, (np.full(windows, bus), win, np.full(windows, 8), np.zeros(windows, np.int64),
+                                       np.zeros(windows, np.int64), count), strict=True))
+    sim_s = (windows - 1) * TRAFFIC_WINDOW_NS / 1e9
+    run = RunOutput(Transport.DIRECT, {}, {"pmac": {}}, 1.0, sim_s, traffic={"pmac": table})
+    assert bus_load_windows_merged(sim_s) == 4
+    t, load = bus_load_series(rig, run)["sensor"]
+    assert len(t) == len(load) == BUS_LOAD_POINTS
+    assert np.allclose(np.diff(t), 4 * TRAFFIC_WINDOW_NS / 1e9)
+    assert np.allclose(load, load[0]) and load[0] > 0  # every point: the same 1+2+3+4 frames
+
+    short = RunOutput(Transport.DIRECT, {}, {"pmac": {}}, 1.0, 0.05,
+                      traffic={"pmac": {k: v[:5] for k, v in table.items()}})
+    t5, load5 = bus_load_series(rig, short)["sensor"]
+    assert list(t5) == pytest.approx([0.005, 0.015, 0.025, 0.035, 0.045])
+    assert load5[1] / load5[0] == pytest.approx(2.0) and load[0] / load5[0] == pytest.approx(2.5)

@@ -73,6 +73,8 @@ class RunData:
     measured_deflection_um: ArrayF
     forces: dict[str, Series] = field(default_factory=dict)
     bus_load: dict[str, tuple[ArrayF, ArrayF]] = field(default_factory=dict)
+    #: the window of the bus-load series, s (10 ms, longer for a long run: :func:`bus_load_series`)
+    bus_load_window_s: float = TRAFFIC_WINDOW_NS / 1e9
     #: maximum of the predicted deflection inside the groove (DAQ model, or the PMAC's in pmac-only)
     max_predicted_deflection_um: float = float("nan")
 
@@ -211,6 +213,7 @@ def run_data(rig: Rig, run: RunOutput) -> RunData:
         if j1 > j0:
             d.max_predicted_deflection_um = column_max(column(daq, "daq_deflection_um"), j0, j1)
     d.bus_load = bus_load_series(rig, run)
+    d.bus_load_window_s = bus_load_windows_merged(run.sim_time_s) * (TRAFFIC_WINDOW_NS / 1e9)
     return d
 
 
@@ -222,13 +225,34 @@ def _pmac_k_n(rig: Rig) -> float:
                                     p.f("pmac.tilt_deg"))
 
 
-def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[ArrayF, ArrayF]]:
-    """Load of every bus per 10 ms window of virtual time, from the frames nodes really sent.
+#: Points per bus of the bus-load series at most (:func:`bus_load_series`): a run longer
+#: than this many 10 ms windows (164 s) has ``k`` adjacent windows merged, ``k`` the smallest
+#: that fits, so each point is the mean load over ``k`` · 10 ms. The series' memory is then
+#: bounded whatever the run's length; past the bound the plot is coarser, not longer.
+BUS_LOAD_POINTS = 1 << 14
+#: Rows of a traffic table read at a time by :func:`bus_load_series` (6 int64 columns: 384 KiB).
+_TRAFFIC_BLOCK_ROWS = 1 << 13
 
-    Reads each node's traffic table (:mod:`bridge.runtime.traffic`) block by block: the
-    memory is one float per bus and window, not the table.
+
+def bus_load_windows_merged(sim_time_s: float) -> int:
+    """How many 10 ms traffic windows make one point of the bus-load series of a run of
+    ``sim_time_s`` simulated seconds (1 up to :data:`BUS_LOAD_POINTS` windows)."""
+    windows = int(max(0.0, sim_time_s) * 1e9) // TRAFFIC_WINDOW_NS + 1
+    return max(1, -(-windows // BUS_LOAD_POINTS))
+
+
+def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[ArrayF, ArrayF]]:
+    """Load of every bus per window of virtual time, from the frames nodes really sent.
+
+    The window is ``k`` · 10 ms, ``k`` = :func:`bus_load_windows_merged` (1 for a run of up
+    to :data:`BUS_LOAD_POINTS` windows): load = Σ count · frame time / window length, at the
+    window's middle; windows without frames are left out. Reads each node's traffic table
+    (:mod:`bridge.runtime.traffic`) block by block: the memory is at most
+    :data:`BUS_LOAD_POINTS` floats per bus and one block, not the table.
     """
     buses = list(rig.harness.buses)
+    merged = bus_load_windows_merged(run.sim_time_s)
+    points = -(-(int(max(0.0, run.sim_time_s) * 1e9) // TRAFFIC_WINDOW_NS + 1) // merged)
     busy: dict[int, ArrayF] = {}
     frame_s: dict[int, float] = {}  # seconds on the bus of a frame kind: bus, dlc, FD, extended
 
@@ -244,24 +268,26 @@ def bus_load_series(rig: Rig, run: RunOutput) -> dict[str, tuple[ArrayF, ArrayF]
         if tr is None:
             continue
         cols = {k: column(tr, k) for k in TRAFFIC_COLUMNS}
-        for a, b in row_blocks(cols["bus"], rows=1 << 16):
+        for a, b in row_blocks(cols["bus"], rows=_TRAFFIC_BLOCK_ROWS):
             bus, win, dlc, fd, ext, count = (cols[k].read(a, b).astype(np.int64) for k in TRAFFIC_COLUMNS)
             kinds = (bus << 16) | (dlc << 2) | (fd << 1) | ext
             u = np.unique(kinds)
             t = np.array([seconds(int(k)) for k in u])[np.searchsorted(u, kinds)]
             for bi in np.unique(bus).tolist():
                 sel = bus == bi
-                w = win[sel]
-                acc = busy.get(bi, np.zeros(0))
-                if w.max() >= acc.size:
+                w = win[sel] // merged
+                acc = busy.get(bi)
+                if acc is None:
+                    acc = np.zeros(points)
+                if w.max() >= acc.size:  # a frame stamped after the run's end: one more point
                     acc = np.concatenate((acc, np.zeros(int(w.max()) + 1 - acc.size)))
                 np.add.at(acc, w, count[sel] * t[sel])
                 busy[bi] = acc
     out: dict[str, tuple[ArrayF, ArrayF]] = {}
-    w_s = TRAFFIC_WINDOW_NS / 1e9
+    step_s = merged * (TRAFFIC_WINDOW_NS / 1e9)
     for bi, acc in sorted(busy.items()):
         idx = np.flatnonzero(acc)
-        out[buses[bi].name] = ((idx + 0.5).astype(np.float64) * w_s, acc[idx] / w_s)
+        out[buses[bi].name] = ((idx + 0.5).astype(np.float64) * step_s, acc[idx] / step_s)
     return out
 
 

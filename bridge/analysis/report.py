@@ -142,6 +142,6 @@ def plot_busload(path: Path, d: RunData, ceilings: Mapping[str, float]) -> None:
         ax.set_xlabel("time [s]")
         ax.set_ylabel("bus load [%] (worst-case stuffing)")
         ax.set_ylim(0, 100)
-        ax.set_title("bus load per 10 ms window (dotted: ceiling)")
+        ax.set_title(f"bus load per {1e3 * d.bus_load_window_s:g} ms window (dotted: ceiling)")
         ax.legend(loc="upper right")
         save_figure(fig, path)

@@ -177,7 +177,8 @@ class ThesisGroove(Experiment):
                             lambda p: plots.plot_forces(p, d, title, window_s=(mid, mid + 0.03)))]
         if d.bus_load:
             ceilings = {b.name: b.ceiling for b in rig.harness.buses}
-            figs.append(Figure("busload.png", "Load of every bus per 10 ms window (dotted: ceiling)",
+            figs.append(Figure("busload.png", f"Load of every bus per {1e3 * d.bus_load_window_s:g} ms window "
+                                            "(dotted: ceiling)",
                                lambda p: plots.plot_busload(p, d, ceilings)))
         return figs
 

@@ -49,8 +49,11 @@ MANIFEST = "logs.json"
 #: Every column file has a header of exactly this size (npy format 1.0, padded with spaces),
 #: so that it can be rewritten in place as the column grows.
 HEADER_BYTES = 128
-#: Rows per block when a column is read in blocks: about this many bytes per block.
-BLOCK_BYTES = 1 << 20
+#: Rows per block when a column is read in blocks: about this many bytes per block. The
+#: analysis of a run holds a few such blocks at once (two or three columns and their
+#: temporaries): its working memory, fixed whatever the run's length; small enough that a
+#: run whose columns all fit in one block (seconds) and one of hours differ by a few MiB.
+BLOCK_BYTES = 1 << 18
 
 
 class LogStoreError(HilbridgeError, ValueError):
