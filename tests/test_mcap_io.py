@@ -160,7 +160,8 @@ def test_truncated_file_reads_up_to_the_last_complete_chunk(tmp_path: Path, frac
     assert len(back) == len(expected)
     for a, b in zip(expected, back, strict=True):
         assert_same(a, b)
-    text = str(rec[0].message)
+    # the truncation warning, not another one that came up meanwhile (a ResourceWarning of a collected object)
+    text = next(str(w.message) for w in rec if issubclass(w.category, McapTruncatedWarning))
     assert "cut.mcap" in text and f"recovered {len(expected)} messages" in text and "discarded" in text
 
 
