@@ -80,3 +80,30 @@ def test_a_run_and_its_metrics_go_through_the_whole_pipeline(validate: ModuleTyp
     assert 0.0 < extra["true_peak_n"] < 50.0 and extra["z_ferr_max_um"] >= 0.0
     assert json.loads((tmp_path / "s1" / f"{name}.json").read_text())["summary"]["max_abs_error_um"] > 0.0
     assert (tmp_path / "s1" / f"{name}.npz").exists()
+
+
+def test_a_target_not_met_says_why_from_the_runs(validate: ModuleType, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Every missed target gets a point under 'Targets not met': its reason, computed from the runs,
+    or 'not diagnosed' when the row has none, never a traceback when a run it needs was left out."""
+    res = _results([5.0] * 7 + [11.0] * 3)
+    why = validate.Row("error", "—", "< 10 µm", "cmd", ("run",),
+                       lambda R: {"e": R["run"]["summary"]["max_abs_error_um"]}, lambda S: S.f("e", 1, "µm"),
+                       lambda q: q["e"] < 10.0,
+                       lambda r: f"{validate._count(r, lambda R: R['run']['summary']['max_abs_error_um'] > 10, 'run')} "
+                                 "are over")
+    silent = validate.Row("silent", "—", "< 1 µm", "cmd", ("run",),
+                          lambda R: {"e": R["run"]["summary"]["max_abs_error_um"]}, lambda S: "x",
+                          lambda q: q["e"] < 1.0)
+    needs_more = validate.Row("needs", "—", "< 1 µm", "cmd", ("run",),
+                              lambda R: {"e": R["run"]["summary"]["max_abs_error_um"]}, lambda S: "x",
+                              lambda q: q["e"] < 1.0, lambda r: str(r[1]["absent"]))
+    met = validate.Row("fine", "—", "< 100 µm", "cmd", ("run",),
+                       lambda R: {"e": R["run"]["summary"]["max_abs_error_um"]}, lambda S: "x",
+                       lambda q: q["e"] < 100.0, lambda r: "never shown")
+    monkeypatch.setattr(validate, "rows", lambda: [why, silent, needs_more, met])
+    verdicts = {r.quantity: validate.evaluate(r, res) for r in validate.rows()}
+    text = "\n".join(validate.not_met(res, verdicts))
+    assert "*error* — met on the mean, 7 of 10 seeds meet it: 3 of 10 seeds are over" in text
+    assert "*silent* — missed on the mean, 0 of 10 seeds meet it: not diagnosed." in text
+    assert "*needs*" in text and "left out" in text
+    assert "fine" not in text and "never shown" not in text

@@ -109,6 +109,9 @@ RUNS: dict[str, RunSpec] = {
     "touch_depthpmac_0.1": RunSpec("linear-groove", "depth-pmac", {"pmac.program": "touch-off-groove"}, 4.0),
     "touch_depthpmac_1": RunSpec("linear-groove", "depth-pmac", {"pmac.program": "touch-off-groove",
                                                                  "pmac.touch_off_threshold_n": 1.0}, 4.0),
+    "touch_depthpmac_fast_1": RunSpec("linear-groove", "depth-pmac", {"pmac.program": "touch-off-groove",
+                                                                      "pmac.touch_off_threshold_n": 1.0,
+                                                                      **FAST_FILTER}, 4.0),
     "lin_defl_tool2": RunSpec("linear-groove", "deflection", TOOL2),
     "sine1_defl_tool2": RunSpec("sine-groove-1", "deflection", TOOL2),
     "sine2_defl_tool2": RunSpec("sine-groove-2", "deflection", TOOL2),
@@ -118,6 +121,11 @@ RUNS: dict[str, RunSpec] = {
     "lin_defl_heavy": RunSpec("linear-groove", "deflection", HEAVY_Z),
     "lin_none_soft": RunSpec("linear-groove", "none", SOFT),
     "lin_none_20krpm": RunSpec("linear-groove", "none", FAST, 4.0),
+    # the seeded surface form (Fig. 40) removed: what of a row's spread over the seeds it carries
+    "lin_pmaconly_noform": RunSpec("linear-groove", "pmac-only", NOFORM),
+    "lin_none_noform": RunSpec("linear-groove", "none", NOFORM),
+    "lin_defl_noform": RunSpec("linear-groove", "deflection", NOFORM),
+    "lin_none_soft_noform": RunSpec("linear-groove", "none", {**SOFT, **NOFORM}),
     "lin_none_10krpm_short": RunSpec("linear-groove", "none", {}, 4.0),
 }
 #: touch-off contact forces (N) the depth-law start transient is shown at (thesis: about 0.1 N)
@@ -365,7 +373,8 @@ class Row:
 
     ``measure`` reads one seed's results and returns named quantities; ``show`` writes the
     emulator column from their :class:`Spread`; ``judge`` (None: a measurement with no target)
-    decides the target for one set of quantities — applied to the mean and to every seed.
+    decides the target for one set of quantities — applied to the mean and to every seed;
+    ``why_not`` says, from the runs, what keeps the target from being met where it is not.
     """
 
     quantity: str
@@ -376,6 +385,7 @@ class Row:
     measure: Callable[[Mapping[str, Mapping[str, Any]]], Quantities]
     show: Callable[[Spread], str]
     judge: Callable[[Mapping[str, float]], bool] | None = None
+    why_not: Callable[[Results], str] | None = None
 
 
 @dataclass
@@ -419,6 +429,118 @@ def cmd(name: str) -> str:
     return RUNS[name].command()
 
 
+def _over(results: Results, fn: Callable[[Mapping[str, Mapping[str, Any]]], float], *needs: str,
+          digits: int = 1, unit: str = "") -> str:
+    """'mean (lo–hi) unit' of one number over the seeds that have the runs ``needs``."""
+    sp = _across(results, lambda R: {"v": fn(R)}, needs)
+    return "n/a" if sp is None else sp.f("v", digits, unit)
+
+
+def _count(results: Results, ok: Callable[[Mapping[str, Mapping[str, Any]]], bool], *needs: str) -> str:
+    """'k of n seeds' for which ``ok`` holds."""
+    seeds = [s for s in results if all(n in results[s] for n in needs)]
+    return f"{sum(bool(ok(results[s])) for s in seeds)} of {len(seeds)} seeds"
+
+
+def _ratio(R: Mapping[str, Mapping[str, Any]], run: str) -> float:
+    """Multiplication factor over the peak-to-mean of the machine's own F_z, one run."""
+    return _s(R[run], "multiplication_factor") / (_e(R[run], "true_peak_n") / _e(R[run], "true_mean_n"))
+
+
+def _per_n(R: Mapping[str, Mapping[str, Any]], soft: str, base: str) -> float:
+    return _e(R[soft], "deflection_per_captured_n_um") / _e(R[base], "deflection_per_captured_n_um")
+
+
+def _red(R: Mapping[str, Mapping[str, Any]], comp: str, base: str) -> float:
+    return 100 * (1 - _err(R, comp) / _err(R, base))
+
+
+# --- why a target is not met: each from the runs, the rerun without the cause beside it ---------
+
+def _why_ptm(res: Results) -> str:
+    below = 100 * (1 - _m(res, lambda R: _ratio(R, "lin_pmaconly_noform"), "lin_pmaconly_noform"))
+    return ("the factor is a groove measurement and carries the seeded surface form's height, the "
+            "peak-to-mean is a force measurement and does not: factor over peak-to-mean "
+            f"{_over(res, lambda R: _ratio(R, 'lin_pmaconly'), 'lin_pmaconly', digits=2)} with the form, "
+            f"{_over(res, lambda R: _ratio(R, 'lin_pmaconly_noform'), 'lin_pmaconly_noform', digits=2)} without it "
+            f"(`{cmd('lin_pmaconly_noform')}`). Even without the form the factor sits {below:.0f} % below the "
+            "peak-to-mean, because the groove's bottom is left by the flute with the smaller force while the "
+            "peak is the other flute's (the first point of the reading below).")
+
+
+def _why_uncomp(res: Results) -> str:
+    low = _m(res, lambda R: _err(R, "lin_none_noform"), "lin_none_noform") < 27.5
+    return (f"without the surface form the error is {_over(res, lambda R: _err(R, 'lin_none_noform'), 'lin_none_noform', unit='µm')} "
+            f"(`{cmd('lin_none_noform')}`): the emulated cut pushes {'less' if low else 'more'} hard than the "
+            "thesis's (the second point of the reading below). The seeded form adds or takes a few µm, and takes "
+            f"{_count(res, lambda R: not 20 <= _err(R, 'lin_none') <= 35, 'lin_none')} outside 20–35 µm.")
+
+
+def _why_defl(res: Results) -> str:
+    return (f"without the surface form compensation removes {_over(res, lambda R: _red(R, 'lin_defl_noform', 'lin_none_noform'), 'lin_defl_noform', 'lin_none_noform', digits=0, unit='%')} "
+            f"(`{cmd('lin_defl_noform')}`, "
+            f"{_count(res, lambda R: _red(R, 'lin_defl_noform', 'lin_none_noform') >= 80, 'lin_defl_noform', 'lin_none_noform')} "
+            "at ≥ 80 %): the seeds that miss are missed by the form, whose height the force-based prediction "
+            "cannot see.")
+
+
+def _why_depth_nofilter(res: Results) -> str:
+    return ("the emulator's depth law removes more than the thesis's one surviving run did "
+            f"({_over(res, lambda R: _red(R, 'lin_depth_nofilter', 'lin_none'), 'lin_depth_nofilter', 'lin_none', digits=0, unit='%')} "
+            "against 43 %), so the target's upper bound, not its lower, is missed. The thesis does not say what "
+            "limited its run; the emulator has no second source of depth error besides the form and the force "
+            "prediction, so its 43 % is not reproduced.")
+
+
+def _why_depthpmac(res: Results) -> str:
+    return ("the eq. 7 filter (τ = 0.13 s) sits inside the 14 Hz position loop: the loop oscillates with a "
+            "growing amplitude and ends in following-error faults at "
+            f"{_count(res, lambda R: len(R['lin_depthpmac']['summary']['faults']) > 0, 'lin_depthpmac')}; with a ten "
+            f"times faster filter it survives ({_over(res, lambda R: _err(R, 'lin_depthpmac_fast'), 'lin_depthpmac_fast', unit='µm')}, "
+            "the next row). That ~34 of the thesis's ~35 runs were not acceptable agrees with an unstable loop; its "
+            "one acceptable run's 14 → 8 µm does not come out.")
+
+
+def _why_touch_pmac(res: Results) -> str:
+    return ("on the PMAC chain the predicted depth is the filtered mean F_z × 2.90, and behind the τ = 0.13 s "
+            "filter it lags the groove's ramp from the first pass, so it never leads the desired depth and the "
+            "loop has nothing to back away from. The rerun with the ten times faster filter backs away "
+            f"{_over(res, lambda R: _e(R['touch_depthpmac_fast_1'], 'back_um'), 'touch_depthpmac_fast_1', digits=2, unit='µm')} "
+            f"at 1 N (`{cmd('touch_depthpmac_fast_1')}`), the DAQ chain "
+            f"{_over(res, lambda R: _e(R['touch_depth_1'], 'back_um'), 'touch_depth_1', digits=2, unit='µm')}.")
+
+
+def _why_sine1(res: Results) -> str:
+    return ("without the surface form the one-period sine ends at "
+            f"{_over(res, lambda R: _err(R, 'sine1_defl_noform'), 'sine1_defl_noform', unit='µm')} and the slot at "
+            f"{_over(res, lambda R: _err(R, 'lin_defl_noform'), 'lin_defl_noform', unit='µm')}: the emulator has no "
+            "source of error that the sine profile adds besides the filters' lag (4° at 0.52 rad/s, the rows "
+            "below) and the z axis, which tracks the profile within a fraction of a µm (the z-transient rows). "
+            "The thesis's larger sine errors come from z-axis transients that cannot be identified from the "
+            "surviving text (§5.6.2; Figs. 50–51 are captions only), so whether the sine beats the slot is "
+            "decided here by the seeded form.")
+
+
+def _why_capture(res: Results) -> str:
+    return ("under runout the groove is left by the flute with the smaller force while both captures read the "
+            "larger peak (the reading below); with equal flutes the improved capture is better at "
+            f"{_count(res, lambda R: _err(R, 'lin_defl_improved_norunout') < _err(R, 'lin_defl_norunout'), 'lin_defl_norunout', 'lin_defl_improved_norunout')} "
+            "(the next row), as Fig. 47 shows.")
+
+
+def _why_soft(res: Results) -> str:
+    return ("without the surface form the ratio is "
+            f"{_over(res, lambda R: _per_n(R, 'lin_none_soft_noform', 'lin_none_noform'), 'lin_none_soft_noform', 'lin_none_noform', digits=2)} "
+            f"(`{cmd('lin_none_soft_noform')}`, "
+            f"{_count(res, lambda R: abs(_per_n(R, 'lin_none_soft_noform', 'lin_none_noform') - 2) <= 0.2, 'lin_none_soft_noform', 'lin_none_noform')} "
+            "within ×2 ± 10 %): the form is height along x that is not force, and it moves the regression's "
+            "slope (the stiff tool's slope "
+            f"{_over(res, lambda R: _e(R['lin_none'], 'deflection_per_captured_n_um'), 'lin_none', digits=2, unit='µm/N')} "
+            "with the form, "
+            f"{_over(res, lambda R: _e(R['lin_none_noform'], 'deflection_per_captured_n_um'), 'lin_none_noform', digits=3, unit='µm/N')} "
+            "without). Why the ratio without the form is a tenth above 2 is not decomposed here.")
+
+
 # --- the rows ------------------------------------------------------------------------------------
 
 
@@ -445,13 +567,24 @@ def rows() -> list[Row]:
             "≈ factor, within 10 %", cmd("lin_pmaconly"), ("lin_pmaconly",),
             lambda R: {"ptm": _e(R["lin_pmaconly"], "true_peak_n") / _e(R["lin_pmaconly"], "true_mean_n"),
                        "mf": _s(R["lin_pmaconly"], "multiplication_factor")},
-            lambda S: S.f("ptm", 2), lambda q: abs(q["mf"] / q["ptm"] - 1) <= 0.10))
+            lambda S: S.f("ptm", 2), lambda q: abs(q["mf"] / q["ptm"] - 1) <= 0.10, _why_ptm))
+    add(Row("… without the surface form (`workpiece.form_pv_um=0`): factor and peak-to-mean", "—", "",
+            cmd("lin_pmaconly_noform"), ("lin_pmaconly_noform",),
+            lambda R: {"mf": _s(R["lin_pmaconly_noform"], "multiplication_factor"),
+                       "ptm": _e(R["lin_pmaconly_noform"], "true_peak_n") / _e(R["lin_pmaconly_noform"], "true_mean_n")},
+            lambda S: f"factor {S.f('mf', 2)}, peak-to-mean {S.f('ptm', 2)}"))
     add(Row("uncompensated linear groove: max error", "~25–27 µm", "20–35 µm", cmd("lin_none"), ("lin_none",),
-            lambda R: {"e": _err(R, "lin_none")}, lambda S: S.f("e", 1, "µm"), lambda q: 20 <= q["e"] <= 35))
+            lambda R: {"e": _err(R, "lin_none")}, lambda S: S.f("e", 1, "µm"), lambda q: 20 <= q["e"] <= 35,
+            _why_uncomp))
     add(Row("predicted-deflection compensation: max error", "a few µm (Fig. 28)", "≥ 80 % less", cmd("lin_defl"),
             ("lin_none", "lin_defl"),
             lambda R: {"e": _err(R, "lin_defl"), "red": 100 * (1 - _err(R, "lin_defl") / _err(R, "lin_none"))},
-            lambda S: f"{S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}", lambda q: q["red"] >= 80))
+            lambda S: f"{S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}", lambda q: q["red"] >= 80, _why_defl))
+    add(Row("… both without the surface form (`workpiece.form_pv_um=0`)", "—", "", cmd("lin_defl_noform"),
+            ("lin_none_noform", "lin_defl_noform"),
+            lambda R: {"e0": _err(R, "lin_none_noform"), "e": _err(R, "lin_defl_noform"),
+                       "red": _red(R, "lin_defl_noform", "lin_none_noform")},
+            lambda S: f"{S.f('e0', 1)} → {S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}"))
     add(Row("deflection compensation with a 0.4 s force drop-out", "stable (encoder stays in the loop)",
             "no fault, error below uncompensated", cmd("lin_defl_dropout"), ("lin_none", "lin_defl_dropout"),
             lambda R: {"e": _err(R, "lin_defl_dropout"), "e0": _err(R, "lin_none"),
@@ -469,7 +602,7 @@ def rows() -> list[Row]:
                        "red": 100 * (1 - _err(R, "lin_depth_nofilter") / _err(R, "lin_none")),
                        "back": _e(R["lin_depth_nofilter"], "back_um")},
             lambda S: f"{S.f('e0', 1)} → {S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}; backs away "
-                      f"{S.f('back', 2, 'µm')}", lambda q: 20 <= q["red"] <= 70))
+                      f"{S.f('back', 2, 'µm')}", lambda q: 20 <= q["red"] <= 70, _why_depth_nofilter))
     add(Row("predicted depth with a 0.4 s force drop-out at 8 s", "predicted depth → 0, the loop plunges",
             "plunge > 5 µm", cmd("lin_depth_nofilter_dropout"), ("lin_depth_nofilter_dropout",),
             lambda R: {"pl": _e(R["lin_depth_nofilter_dropout"], "plunge_um"),
@@ -497,13 +630,17 @@ def rows() -> list[Row]:
                                 "faults": float(len(R[n]["summary"]["faults"]))},
                 lambda S: f"{S.f('e0', 1)} → {S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}; "
                           f"{S.f('faults', 0)} fault frames",
-                (lambda q: 20 <= q["red"] <= 70) if judged else None))
+                (lambda q: 20 <= q["red"] <= 70) if judged else None, _why_depthpmac if judged else None))
     add(Row("… start transient: touch off (thesis: 0.1 N), then the groove (α = 0.99)",
             "zero desired depth but a measured force: backs away", "grows with the contact, > 0.5 µm at 1 N",
             cmd("touch_depthpmac_1"), ("touch_depthpmac_0.1", "touch_depthpmac_1"),
             lambda R: {"b0": _e(R["touch_depthpmac_0.1"], "back_um"), "b1": _e(R["touch_depthpmac_1"], "back_um")},
             lambda S: f"backs away {S.f('b0', 2, 'µm')} at 0.1 N, {S.f('b1', 2, 'µm')} at 1 N of start contact",
-            lambda q: q["b1"] >= q["b0"] and q["b1"] > 0.5))
+            lambda q: q["b1"] >= q["b0"] and q["b1"] > 0.5, _why_touch_pmac))
+    add(Row("… the same with the faster PMAC filter (α = 0.9; not the thesis's)", "—", "",
+            cmd("touch_depthpmac_fast_1"), ("touch_depthpmac_fast_1",),
+            lambda R: {"b": _e(R["touch_depthpmac_fast_1"], "back_um")},
+            lambda S: f"backs away {S.f('b', 2, 'µm')} at 1 N of start contact"))
     add(Row("… force drop-out at 8 s (α = 0.9)", "predicted depth → 0, the loop plunges", "plunge > 5 µm",
             cmd("lin_depthpmac_fast_dropout"), ("lin_depthpmac_fast_dropout",),
             lambda R: {"pl": _e(R["lin_depthpmac_fast_dropout"], "plunge_um")},
@@ -513,7 +650,7 @@ def rows() -> list[Row]:
                 cmd(f"{k}_defl"), (f"{k}_defl", f"{k}_none", "lin_defl"),
                 lambda R, k=k: {"e": _err(R, f"{k}_defl"), "u": _err(R, f"{k}_none"), "l": _err(R, "lin_defl")},
                 lambda S: f"{S.f('e', 1, 'µm')} ({S.f('u', 1, 'µm')}); slot {S.f('l', 1, 'µm')}",
-                lambda q: q["e"] > q["l"]))
+                lambda q: q["e"] > q["l"], _why_sine1 if k == "sine1" else None))
         add(Row(f"{label}: without the first-order filters (§5.6.3)", "smaller error", "", cmd(f"{k}_defl_nofilter"),
                 (f"{k}_defl", f"{k}_defl_nofilter"),
                 lambda R, k=k: {"e": _err(R, f"{k}_defl_nofilter"),
@@ -549,7 +686,7 @@ def rows() -> list[Row]:
             lambda R: {"a": _err(R, "lin_defl"), "b": _err(R, "lin_defl_improved"),
                        "ra": _s(R["lin_defl"], "rms_error_um"), "rb": _s(R["lin_defl_improved"], "rms_error_um")},
             lambda S: f"max {S.f('a', 1)} → {S.f('b', 1, 'µm')}, rms {S.f('ra', 2)} → {S.f('rb', 2, 'µm')}",
-            lambda q: q["b"] < q["a"]))
+            lambda q: q["b"] < q["a"], _why_capture))
     add(Row("… with equal flutes (no runout): the capture's reading and the groove come from the same pass",
             "—", "improved smaller", cmd("lin_defl_improved_norunout"),
             ("lin_defl_norunout", "lin_defl_improved_norunout"),
@@ -564,7 +701,13 @@ def rows() -> list[Row]:
                        "d0": _s(R["lin_none"], "max_measured_deflection_um"),
                        "d1": _s(R["lin_none_soft"], "max_measured_deflection_um")},
             lambda S: f"{S.f('a', 2)} → {S.f('b', 2, 'µm/N')} (×{S.f('r', 2)}); max deflection "
-                      f"{S.f('d0', 1)} → {S.f('d1', 1, 'µm')}", lambda q: abs(q["r"] - 2) <= 0.2))
+                      f"{S.f('d0', 1)} → {S.f('d1', 1, 'µm')}", lambda q: abs(q["r"] - 2) <= 0.2, _why_soft))
+    add(Row("… both without the surface form (`workpiece.form_pv_um=0`)", "—", "", cmd("lin_none_soft_noform"),
+            ("lin_none_noform", "lin_none_soft_noform"),
+            lambda R: {"a": _e(R["lin_none_noform"], "deflection_per_captured_n_um"),
+                       "b": _e(R["lin_none_soft_noform"], "deflection_per_captured_n_um"),
+                       "r": _per_n(R, "lin_none_soft_noform", "lin_none_noform")},
+            lambda S: f"{S.f('a', 3)} → {S.f('b', 3, 'µm/N')} (×{S.f('r', 2)})"))
 
     def spin_q(R: Mapping[str, Mapping[str, Any]]) -> Quantities:
         a, b = R["lin_none_10krpm_short"]["extra"], R["lin_none_20krpm"]["extra"]
@@ -638,15 +781,22 @@ def plots(results: Results, out: Path, img: Path) -> None:
         plt.close(fig)
     air = [n for n in ("air_lin", "air_sine2") if n in R]
     if air:
-        fig, ax = plt.subplots(figsize=(7.5, 3.4))
+        # the retract after the groove moves the axis fast (tens of µm of following error): the
+        # right panel is scaled to the groove, where the table's rows measure
+        fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 3.4))
+        zmax = max(float(R[n]["extra"]["z_ferr_max_um"]) for n in air)
         for n in air:
             z = load(n)
-            ax.plot(z["t_pmac"], z["z_ferr_um"], lw=0.8, label=f"{RUNS[n].experiment}, non-cutting")
-        ax.set_xlabel("time [s]")
-        ax.set_ylabel("z following error [µm]")
-        ax.set_title(f"z-axis transients without cutting (Fig. 50–51 style), seed {seed}")
-        ax.legend(fontsize=8)
-        ax.grid(alpha=0.3)
+            for ax in (a1, a2):
+                ax.plot(z["t_pmac"], z["z_ferr_um"], lw=0.8, label=f"{RUNS[n].experiment}, non-cutting")
+        a1.set_title(f"z-axis transients without cutting (Fig. 50–51 style), seed {seed}", fontsize=9)
+        a2.set_ylim(-1.5 * zmax, 1.5 * zmax)
+        a2.set_title(f"the same, scaled to the groove (max |error| there {zmax:.2f} µm)", fontsize=9)
+        for ax in (a1, a2):
+            ax.set_xlabel("time [s]")
+            ax.set_ylabel("z following error [µm]")
+            ax.grid(alpha=0.3)
+        a1.legend(fontsize=8)
         fig.tight_layout()
         fig.savefig(img / "validation_ztransient.png", dpi=110)
         plt.close(fig)
@@ -732,8 +882,9 @@ def document(results: Results, write_cmd: str) -> str:
     failed = [q for q, v in verdicts.items() if v.met is False]
     lines += ["", f"Targets met on the mean and on ≥ {quorum}/{n_seeds} seeds: "
               f"{sum(1 for v in verdicts.values() if v.met)} of {sum(1 for v in verdicts.values() if v.met is not None)}."
-              + (" Not met: " + "; ".join(f"*{q}*" for q in failed) + " — see the reading below." if failed else ""),
-              "", "![linear](img/validation_linear.png)", "", "![force](img/validation_force.png)", ""]
+              + (" The others are below, each with what keeps it from being met." if failed else ""), ""]
+    lines += not_met(results, verdicts)
+    lines += ["![linear](img/validation_linear.png)", "", "![force](img/validation_force.png)", ""]
     lines += reading(results)
     lines += sampling_table(results)
     for group, title in (("sine1", "One-period modified sine"), ("sine2", "Two-period modified sine"),
@@ -747,6 +898,23 @@ def document(results: Results, write_cmd: str) -> str:
               "See [calibration.md](calibration.md), [machine-model.md](machine-model.md), [daq.md](daq.md) "
               "and [pmac.md](pmac.md).", ""]
     return "\n".join(lines)
+
+
+def not_met(results: Results, verdicts: Mapping[str, Verdict]) -> list[str]:
+    """One point per target not met: on the mean or not, how many seeds meet it, and why (from the runs)."""
+    by_name = {r.quantity: r for r in rows()}
+    out = []
+    for q, v in verdicts.items():
+        if v.met is not False:
+            continue
+        why = by_name[q].why_not
+        try:
+            reason = why(results) if why is not None else "not diagnosed."
+        except KeyError:  # a run the reason needs was left out (--only)
+            reason = "its diagnosis needs runs left out of this regeneration."
+        out.append(f"* *{q}* — {'met' if v.on_mean else 'missed'} on the mean, {v.seeds_ok} of {v.spread.n} "
+                   f"seeds meet it: {reason}")
+    return ["## Targets not met, and why", "", *out, ""] if out else []
 
 
 def sampling_table(results: Results) -> list[str]:
@@ -893,8 +1061,9 @@ def reading(results: Results) -> list[str]:
             f"Fig. 2) the eq. 7 filter, τ = 0.13 s, sits inside a 14 Hz position loop: the loop oscillates with a "
             f"growing amplitude and ends at {e_p:.1f} µm with following-error faults — not acceptable, as 34 of the "
             f"thesis's ~35 runs were; its 14 → 8 µm does not come out. A ten times faster filter (α = 0.9) survives "
-            f"at {e_pf:.1f} µm ({100 * (1 - e_pf / e0):.0f} % less). The start transient (backing away at zero "
-            "desired depth) and the plunge on a drop-out come out as the thesis describes.",
+            f"at {e_pf:.1f} µm ({100 * (1 - e_pf / e0):.0f} % less). The plunge on a drop-out comes out on both "
+            "chains as the thesis describes, the start transient (backing away at zero desired depth) on the DAQ "
+            "chain only (see *Targets not met* for the PMAC chain).",
         ]
     need = {"sine1_defl", "sine2_defl", "lin_defl", "sine1_defl_nofilter", "sine2_defl_nofilter",
             "sine1_defl_noform", "sine2_defl_noform", "air_sine2"}
