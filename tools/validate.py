@@ -48,7 +48,7 @@ AIR = {"workpiece.z_offset_um": -500.0}
 ISOTROPIC = {"tool.radial_stiffness_n_per_m": 1_421_000.0}
 SOFT = {"tool.stiffness_source": "custom", "tool.true_stiffness_n_per_m": 227_560.0}
 FAST = {"spindle.speed_rpm": 20_000, "pmac.spindle_rpm": 20_000}
-#: the PMAC's eq. 7 filter at α = 0.9 (τ = 12 ms) instead of 0.99 (τ = 0.13 s)
+#: the PMAC's eq. 7 filter at α = 0.9 (τ = 12 ms at 752 Hz) instead of 0.99 (τ = 0.13 s)
 FAST_FILTER = {"pmac.alpha": 0.9}
 TOOL2 = {"machine.tool_instance": 2}
 #: equal flutes: no runout, so the peak force and the groove come from the same pass shape
@@ -455,6 +455,25 @@ def _red(R: Mapping[str, Mapping[str, Any]], comp: str, base: str) -> float:
     return 100 * (1 - _err(R, comp) / _err(R, base))
 
 
+def _tau_s(values: Mapping[str, Any] | None = None) -> float:
+    """Time constant (s) of the PMAC's eq. 7 filter y_k = α·y_k−1 + (1 − α)·x_k at its loop rate:
+    τ = T·α/(1 − α), T = 1/loop rate (the rig's defaults, overridden by ``values``)."""
+    from firmware_sim.pmac import Pmac
+
+    p = Pmac.default_params(dict(values or {}))
+    a = p.f("pmac.alpha")
+    return a / (1 - a) / p.f("pmac.loop_hz")
+
+
+def _lag_deg(tau_s: float, w_rad_s: float) -> float:
+    """Phase lag (deg) of a first-order lag τ at ω: atan(ω·τ)."""
+    return math.degrees(math.atan(w_rad_s * tau_s))
+
+
+#: the sine programs' angular frequencies along the groove (rad/s): one and two periods in 12 s
+SINE_W_RAD_S = {"sine1": 2 * math.pi / 12.0, "sine2": 4 * math.pi / 12.0}
+
+
 # --- why a target is not met: each from the runs, the rerun without the cause beside it ---------
 
 def _why_ptm(res: Results) -> str:
@@ -493,18 +512,19 @@ def _why_depth_nofilter(res: Results) -> str:
 
 
 def _why_depthpmac(res: Results) -> str:
-    return ("the eq. 7 filter (τ = 0.13 s) sits inside the 14 Hz position loop: the loop oscillates with a "
+    return (f"the eq. 7 filter (τ = {_tau_s():.2f} s) sits inside the z position loop: the loop oscillates with a "
             "growing amplitude and ends in following-error faults at "
-            f"{_count(res, lambda R: len(R['lin_depthpmac']['summary']['faults']) > 0, 'lin_depthpmac')}; with a ten "
-            f"times faster filter it survives ({_over(res, lambda R: _err(R, 'lin_depthpmac_fast'), 'lin_depthpmac_fast', unit='µm')}, "
+            f"{_count(res, lambda R: len(R['lin_depthpmac']['summary']['faults']) > 0, 'lin_depthpmac')}; with the "
+            f"{_tau_s() / _tau_s(FAST_FILTER):.0f} times faster filter it survives ({_over(res, lambda R: _err(R, 'lin_depthpmac_fast'), 'lin_depthpmac_fast', unit='µm')}, "
             "the next row). That ~34 of the thesis's ~35 runs were not acceptable agrees with an unstable loop; its "
             "one acceptable run's 14 → 8 µm does not come out.")
 
 
 def _why_touch_pmac(res: Results) -> str:
-    return ("on the PMAC chain the predicted depth is the filtered mean F_z × 2.90, and behind the τ = 0.13 s "
-            "filter it lags the groove's ramp from the first pass, so it never leads the desired depth and the "
-            "loop has nothing to back away from. The rerun with the ten times faster filter backs away "
+    return ("on the PMAC chain the predicted depth is the filtered mean F_z × 2.90, and behind the "
+            f"τ = {_tau_s():.2f} s filter it lags the groove's ramp from the first pass, so it never leads the "
+            "desired depth and the loop has nothing to back away from. The rerun with the "
+            f"{_tau_s() / _tau_s(FAST_FILTER):.0f} times faster filter (τ = {1e3 * _tau_s(FAST_FILTER):.0f} ms) backs away "
             f"{_over(res, lambda R: _e(R['touch_depthpmac_fast_1'], 'back_um'), 'touch_depthpmac_fast_1', digits=2, unit='µm')} "
             f"at 1 N (`{cmd('touch_depthpmac_fast_1')}`), the DAQ chain "
             f"{_over(res, lambda R: _e(R['touch_depth_1'], 'back_um'), 'touch_depth_1', digits=2, unit='µm')}.")
@@ -514,7 +534,8 @@ def _why_sine1(res: Results) -> str:
     return ("without the surface form the one-period sine ends at "
             f"{_over(res, lambda R: _err(R, 'sine1_defl_noform'), 'sine1_defl_noform', unit='µm')} and the slot at "
             f"{_over(res, lambda R: _err(R, 'lin_defl_noform'), 'lin_defl_noform', unit='µm')}: the emulator has no "
-            "source of error that the sine profile adds besides the filters' lag (4° at 0.52 rad/s, the rows "
+            "source of error that the sine profile adds besides the filters' lag "
+            f"({_lag_deg(_tau_s(), SINE_W_RAD_S['sine1']):.0f}° at {SINE_W_RAD_S['sine1']:.2f} rad/s, the rows "
             "below) and the z axis, which tracks the profile within a fraction of a µm (the z-transient rows). "
             "The thesis's larger sine errors come from z-axis transients that cannot be identified from the "
             "surviving text (§5.6.2; Figs. 50–51 are captions only), so whether the sine beats the slot is "
@@ -1038,7 +1059,9 @@ def reading(results: Results) -> list[str]:
             f"(no lift) gives a factor of {mf_iso:.2f}; the Table 1 tool gives {mf:.2f} (thesis 2.90). The factor "
             "rests on two things the thesis does not state: the lean of the shank (along the feed here; against "
             "it the row above shows the factor collapse, the lift turning into a push down) and the runout "
-            f"phase. Its spread over the seeds ({mf_lo:.2f}–{mf_hi:.2f}) comes from the seeded surface form.",
+            f"phase. Its spread over the seeds ({mf_lo:.2f}–{mf_hi:.2f}) comes from the seeded surface form"
+            + (f" (without it: {_over(results, lambda R: _s(R['lin_pmaconly_noform'], 'multiplication_factor'), 'lin_pmaconly_noform', digits=2)})."
+               if "lin_pmaconly_noform" in results[min(results)] else "."),
         ]
         e0 = err("lin_none")
         pred = m(lambda R: _s(R["lin_pmaconly"], "max_predicted_deflection_um"), "lin_pmaconly")
@@ -1058,9 +1081,10 @@ def reading(results: Results) -> list[str]:
             "* **Predicted depth.** With the DAQ's prediction and without the PMAC's filter the depth law takes "
             f"the error from {e0:.1f} to {e_d:.1f} µm ({100 * (1 - e_d / e0):.0f} % less; the thesis's one "
             "acceptable run of ~35: 43 %). On the PMAC alone (§5.2.1's experiment, the filtered F_z × 2.90 through "
-            f"Fig. 2) the eq. 7 filter, τ = 0.13 s, sits inside a 14 Hz position loop: the loop oscillates with a "
+            f"Fig. 2) the eq. 7 filter, τ = {_tau_s():.2f} s, sits inside the z position loop: the loop oscillates with a "
             f"growing amplitude and ends at {e_p:.1f} µm with following-error faults — not acceptable, as 34 of the "
-            f"thesis's ~35 runs were; its 14 → 8 µm does not come out. A ten times faster filter (α = 0.9) survives "
+            f"thesis's ~35 runs were; its 14 → 8 µm does not come out. A {_tau_s() / _tau_s(FAST_FILTER):.0f} times faster filter "
+            f"(α = {FAST_FILTER['pmac.alpha']:g}) survives "
             f"at {e_pf:.1f} µm ({100 * (1 - e_pf / e0):.0f} % less). The plunge on a drop-out comes out on both "
             "chains as the thesis describes, the start transient (backing away at zero desired depth) on the DAQ "
             "chain only (see *Targets not met* for the PMAC chain).",
@@ -1068,10 +1092,10 @@ def reading(results: Results) -> list[str]:
     need = {"sine1_defl", "sine2_defl", "lin_defl", "sine1_defl_nofilter", "sine2_defl_nofilter",
             "sine1_defl_noform", "sine2_defl_noform", "air_sine2"}
     if need <= set(results[min(results)]):
-        tau_s = (1 / 752.0) * 0.99 / 0.01
+        tau_s = _tau_s()
         parts = []
-        for k, w in (("sine1", 2 * math.pi / 12.0), ("sine2", 4 * math.pi / 12.0)):
-            parts.append(f"{err(f'{k}_defl'):.1f} µm ({math.degrees(math.atan(w * tau_s)):.0f}° of filter lag at "
+        for k, w in SINE_W_RAD_S.items():
+            parts.append(f"{err(f'{k}_defl'):.1f} µm ({_lag_deg(tau_s, w):.0f}° of filter lag at "
                          f"{w:.2f} rad/s; {err(f'{k}_defl_nofilter'):.1f} µm without the filters, "
                          f"{err(f'{k}_defl_noform'):.1f} µm without the surface form)")
         out += [
