@@ -12,7 +12,9 @@ runs (a hub, ``hilbridge node … --realtime`` per device, one shared epoch; her
 run (``pmac.groove_length_mm`` = feed × seconds). With ``--colocated`` the PMAC and the machine
 run co-located in one process (``hilbridge node pmac,machine``: in-process buses, only the
 DAQ's wires on the hub) and the DAQ is a node process of its own on the hub: the external
-device, as a real DAQ would be (``hilbridge run --external daq``). It prints per node:
+device, as a real DAQ would be (``hilbridge run --external daq``). It prints the load average
+and, on Linux, the hypervisor's steal time during the run (on a virtual machine a late wake-up
+or a long cycle often has no cause inside it: the host ran something else), and per node:
 
 * what the process got of SCHED_FIFO, CPU affinity, mlockall (by default every process asks
   for them where permitted; ``--ordinary-scheduling`` asks for none);
@@ -58,6 +60,31 @@ from bridge.transports.busmap import hub_map  # noqa: E402
 BUSY_LOOP = "while True:\n    pass\n"
 
 
+def cpu_ticks() -> dict[str, int] | None:
+    """Linux: the machine's CPU time so far, in clock ticks (``/proc/stat``'s ``cpu`` line), by kind.
+
+    ``steal`` is time the hypervisor ran something else while a virtual CPU of this machine had
+    work: a real-time loop cannot run then, whatever its priority. None where there is no
+    ``/proc/stat``.
+    """
+    try:
+        first = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+    except OSError:
+        return None
+    kinds = ("user", "nice", "system", "idle", "iowait", "irq", "softirq", "steal")
+    return {k: int(v) for k, v in zip(kinds, first[1:], strict=False)}
+
+
+def steal_note(before: dict[str, int] | None, after: dict[str, int] | None) -> str:
+    """'steal 0.60 s of 130 CPU-s (0.46 %)' between two :func:`cpu_ticks` readings."""
+    if before is None or after is None:
+        return "steal time unknown"
+    hz = os.sysconf("SC_CLK_TCK")
+    d = {k: (after[k] - before[k]) / hz for k in after}
+    total = sum(d.values())
+    return f"hypervisor steal {d['steal']:.2f} s of {total:.0f} CPU-s ({100 * d['steal'] / max(total, 1e-9):.2f} %)"
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--seconds", type=float, default=60.0, help="run length (simulated = wall) in s, default 60")
@@ -100,15 +127,17 @@ def main() -> int:
     try:
         time.sleep(1.0 if busy is not None else 0.0)  # let the busy loop take its core first
         load0 = os.getloadavg()
+        ticks0 = cpu_ticks()
         t0 = time.perf_counter()
         out, hub_os = _run(rig, opts, groups, args.workdir, args.kill_daq_at, hub_priority, hub_cpus)
         wall = time.perf_counter() - t0
+        steal = steal_note(ticks0, cpu_ticks())
     finally:
         if busy is not None:
             busy.kill()
             busy.wait()
     print(f"# {platform.node()} {platform.machine()} {os.cpu_count()} CPUs, Python {platform.python_version()}, "
-          f"load average before {load0[0]:.2f}, after {os.getloadavg()[0]:.2f}"
+          f"load average before {load0[0]:.2f}, after {os.getloadavg()[0]:.2f}, {steal}"
           + (", one core held by a busy loop" if busy is not None else ""))
     print(f"# {args.seconds:g} s run ({wall:.1f} s wall including start-up), groove {length_mm:g} mm, transport hub, "
           f"processes {' | '.join('+'.join(g) for g in groups)}, options {opts}")
@@ -137,7 +166,8 @@ def main() -> int:
               f"{pmac['jitter_us']['p99']} us (target <= 200), t_done {out['pmac']['t_done_s']:.3f} of "
               f"{args.seconds:g} s")
     if args.json is not None:
-        args.json.write_text(json.dumps({"hub": hub_os, **{n: s["realtime"] for n, s in out.items()}}, indent=1) + "\n")
+        args.json.write_text(json.dumps({"hub": hub_os, "machine_cpu": steal,
+                                         **{n: s["realtime"] for n, s in out.items()}}, indent=1) + "\n")
     return 1 if faults and args.kill_daq_at is None else 0
 
 

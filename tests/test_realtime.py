@@ -26,9 +26,11 @@ from bridge.runtime.logstore import read_node_logs
 from bridge.runtime.realtime import MIN_CYCLE_NS, RealtimeOptions, RealtimeRuntime
 from bridge.runtime.results import EXIT_FAULT
 from bridge.runtime.streams import ArrivalStamp, LatestValueStore
+from bridge.runtime.traffic import TRAFFIC_WINDOW_NS
 from bridge.transports.busmap import Transport, hub_map
 from bridge.transports.hub import HubServer
 from bridge.transports.reconnect import ReconnectingBus
+from firmware_sim.base import MemoryLogStore
 from firmware_sim.pmac import LOG_COLUMNS
 from protocols.frames import EventCodec, Fault, FaultCode
 from protocols.wires import Node
@@ -60,6 +62,32 @@ def test_cycle_is_the_shortest_output_frame_period_at_least_1_ms() -> None:
         finally:
             for b in buses.values():
                 b.shutdown()
+
+
+def test_a_real_time_node_defers_its_traffic_log_with_its_device_logs() -> None:
+    """Every log a node writes while it runs is one of its ``log_books``, which a real-time loop
+    defers to the slack after a cycle: the traffic log's 1 MiB chunk, written inside a cycle,
+    had stalled the loop for 3-9 ms every few seconds."""
+    rig = experiment_rig("linear-groove")
+    buses = {b: can.Bus(interface="virtual", channel=f"rt-books-{b}") for b in rig.harness.buses_of("pmac")}
+    try:
+        rt = RealtimeRuntime(rig.make_device("pmac"), rig.harness, buses)
+        assert rt.traffic.book in rt.log_books and rt.device.logbook in rt.log_books
+        store = MemoryLogStore()
+        rt.traffic.attach(store)
+        for book in rt.log_books:
+            book.defer_flushes()
+        table = rt.traffic.book.tables["traffic"]
+        for w in range(2 * table.chunk_rows):  # two chunks' worth of windows, one row each
+            rt.traffic.add("sensor", w * TRAFFIC_WINDOW_NS, 8, False, False, 3)
+        written = [len(c["count"]) for c in store.chunks.get("traffic", []) if len(c["count"])]
+        assert written == [] and rt.traffic.book.due  # nothing written inside add: it waits for the slack
+        assert rt.traffic.book.flush_due()
+        written = [len(c["count"]) for c in store.chunks["traffic"] if len(c["count"])]
+        assert written == [2 * table.chunk_rows - 1]  # every closed window, in the slack (the last is open)
+    finally:
+        for b in buses.values():
+            b.shutdown()
 
 
 def test_epoch_handshake_and_bad_epoch_lines() -> None:

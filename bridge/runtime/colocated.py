@@ -284,8 +284,9 @@ class RealtimeGroup:
         for n in self.nodes:
             n.os_setup = self.os_setup
             n.ignore_unread()
-            n.device.logbook.defer_flushes()
-        logbooks = [n.device.logbook for n in self.nodes]
+        logbooks = [book for n in self.nodes for book in n.log_books]
+        for book in logbooks:
+            book.defer_flushes()
         self._wait_until(self.epoch_ns)
         now = clock()
         for n in self.nodes:

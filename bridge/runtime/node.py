@@ -66,7 +66,7 @@ from bridge.runtime.streams import (
 )
 from bridge.runtime.traffic import TrafficLog
 from bridge.transports.message import WireMessage
-from firmware_sim.base import ArrayF, Device, DeviceState, Inputs, Outputs
+from firmware_sim.base import ArrayF, Device, DeviceState, Inputs, LogBook, Outputs
 from protocols.counters import unwrap
 from protocols.errors import FrameError, HilbridgeError
 from protocols.frames import (
@@ -904,6 +904,12 @@ class NodeRuntime(Inputs, Outputs):
 
     def frames_by_bus(self) -> dict[str, int]:
         return self.traffic.frames_by_bus()
+
+    @property
+    def log_books(self) -> tuple[LogBook, ...]:
+        """Every log this node writes as it runs: the device's and its own traffic's (a real-time
+        loop defers their chunks to the slack after a cycle, all of them)."""
+        return (self.device.logbook, self.traffic.book)
 
     def _done_ns(self) -> int:
         """How far the device has advanced (its input stores keep what it can still read from here)."""

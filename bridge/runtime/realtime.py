@@ -521,8 +521,9 @@ class RealtimeRuntime(NodeRuntime):
         gc_mode = quiet_gc()
         if self.os_setup is not None:
             self.os_setup.gc = gc_mode
-        logbook = self.device.logbook
-        logbook.defer_flushes()
+        books = self.log_books
+        for book in books:
+            book.defer_flushes()
         self._wait_until(self.epoch_ns)
         self.start(clock())
         ended = False
@@ -531,8 +532,10 @@ class RealtimeRuntime(NodeRuntime):
                 self._wait_until(self.ready_ns)
                 self.cycle(clock())
                 collect_young()  # in the slack after the cycle's work, never a full pass
-                if logbook.due and self.ready_ns - clock() > FLUSH_SLACK_NS:
-                    logbook.flush_due()  # likewise: one log chunk at most, when it fits before the next cycle
+                if self.ready_ns - clock() > FLUSH_SLACK_NS:
+                    # likewise: one log chunk at most, when it fits before the next cycle (the
+                    # traffic log's too: a 1 MiB chunk of it took 3-9 ms inside a cycle)
+                    any(book.flush_due() for book in books)
                 if progress is not None:
                     progress(self.t_done_ns)
                 if self.should_stop():
