@@ -33,6 +33,7 @@ from __future__ import annotations
 import difflib
 import enum
 import math
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -359,6 +360,13 @@ LOG_CHUNK_BYTES_REALTIME = 1 << 14
 #: A deferred table flushes at once when it holds this many chunks' rows or blocks (the
 #: bound when the loop never has slack).
 LOG_DEFERRED_CHUNKS_MAX = 8
+#: With a time budget (:meth:`LogBook.flush_due`), a due table is written only where its chunk is
+#: expected to fit: the decaying maximum of its own chunk writes, which lose this share (1/16)
+#: per write …
+LOG_FLUSH_COST_DECAY = 16
+#: … and a table passed over this many times is written in the next slack anyway (so it never
+#: reaches the bound above, where its chunks would be written at once inside a device step).
+LOG_FLUSH_PASSES_MAX = 32
 #: What one pending row of a table of Python floats costs, per field (a float object and
 #: its tuple slot); tables of arrays count 8 bytes per element.
 _ROW_FIELD_BYTES = 40
@@ -461,6 +469,10 @@ class LogTable:
         self.chunk_rows = max(1, book.chunk_bytes // max(1, row_bytes))
         self.chunk_blocks = LOG_CHUNK_BLOCKS
         self.due = False
+        #: expected duration of one chunk write (ns; decaying maximum of the timed ones) and the
+        #: times the table was passed over for want of slack (:meth:`LogBook.flush_due`)
+        self.flush_cost_ns = 0
+        self.passed_over = 0
 
     def append(self, *block: Any) -> None:
         """Append one block: one value per field, in the order of ``fields``."""
@@ -537,12 +549,28 @@ class LogBook:
                 # 4-10 ms for a table in its first flush), not in the loop's first chunk
                 self.store.append(t.name, t.empty_columns())
 
-    def flush_due(self) -> bool:
-        """Write the oldest full table's chunk; False when none was due."""
+    def flush_due(self, budget_ns: int | None = None) -> bool:
+        """Write the oldest full table's chunk; False when none was due.
+
+        With ``budget_ns`` (the time left before the loop's next cycle), the oldest due table
+        whose chunk is expected to take at most that long (``flush_cost_ns``, timed here), or
+        that was passed over :data:`LOG_FLUSH_PASSES_MAX` times; False when there is none.
+        """
         if not self.due:
             return False
-        self.due[0].flush()
-        return True
+        if budget_ns is None:
+            self.due[0].flush()
+            return True
+        for t in self.due:
+            if t.flush_cost_ns <= budget_ns or t.passed_over >= LOG_FLUSH_PASSES_MAX:
+                t0 = time.perf_counter_ns()
+                t.flush()
+                took = time.perf_counter_ns() - t0
+                t.flush_cost_ns = max(took, t.flush_cost_ns - t.flush_cost_ns // LOG_FLUSH_COST_DECAY)
+                t.passed_over = 0
+                return True
+            t.passed_over += 1
+        return False
 
     def table(self, name: str, fields: Mapping[str, FieldShape],
               derive: Callable[[Columns], Columns] | None = None) -> LogTable:

@@ -250,3 +250,35 @@ def test_the_bus_load_series_of_a_long_run_is_bounded() -> None:
     t5, load5 = bus_load_series(rig, short)["sensor"]
     assert list(t5) == pytest.approx([0.005, 0.015, 0.025, 0.035, 0.045])
     assert load5[1] / load5[0] == pytest.approx(2.0) and load[0] / load5[0] == pytest.approx(2.5)
+
+
+def test_a_time_budget_writes_only_the_chunks_that_fit_and_starves_none() -> None:
+    """flush_due(budget_ns): the oldest due table whose timed chunk writes fit the slack left;
+    one passed over LOG_FLUSH_PASSES_MAX times is written anyway, before it would reach the
+    bound where its chunks go at once inside a device step."""
+    book = LogBook()
+    book.defer_flushes(chunk_bytes=800)
+    wide = book.table("wide", {"t": (), "f": (9,)})
+    narrow = book.table("narrow", {"u": (), "g": ()})
+
+    def fill(t: base.LogTable, n: int) -> None:
+        for k in range(n):
+            t.append(np.array([float(k)]), *(np.ones((1, 9)),) if t is wide else (np.array([1.0]),))
+
+    fill(wide, wide.chunk_rows)
+    fill(narrow, narrow.chunk_rows)
+    assert book.due == [wide, narrow]
+    assert book.flush_due(10**9) and wide.flush_cost_ns > 0  # untimed: tried at once, then timed
+    fill(wide, wide.chunk_rows)
+    assert book.due == [narrow, wide]
+    wide.flush_cost_ns, narrow.flush_cost_ns = 800_000, 50_000
+    assert book.flush_due(200_000) and book.due == [wide]  # the narrow chunk fits, the wide does not
+    for _ in range(base.LOG_FLUSH_PASSES_MAX):
+        assert not book.flush_due(200_000)
+    assert book.due == [wide] and wide.passed_over == base.LOG_FLUSH_PASSES_MAX
+    assert book.flush_due(200_000) and not book.due and wide.passed_over == 0  # starved no longer
+    assert not book.flush_due(10**9)  # nothing due
+    fill(wide, wide.chunk_rows)
+    fill(narrow, narrow.chunk_rows)
+    wide.flush_cost_ns = 800_000
+    assert book.flush_due(200_000) and book.due == [wide] and wide.passed_over == 1  # a younger one went first

@@ -52,7 +52,7 @@ from bridge.runtime.os_rt import (
     set_timer_slack,
     warm_up,
 )
-from bridge.runtime.realtime import DEFAULT_SPIN_NS, FLUSH_SLACK_NS, RealtimeRuntime
+from bridge.runtime.realtime import DEFAULT_SPIN_NS, RealtimeRuntime, flush_one
 from bridge.runtime.schedulers import dataflow_order
 from protocols.wires import Harness
 
@@ -325,8 +325,8 @@ class RealtimeGroup:
                         fabric.close(due.name)
                         active.remove(due)
                 collect_young()
-                if active and min(n.ready_ns for n in active) - clock() > FLUSH_SLACK_NS:
-                    any(book.flush_due() for book in logbooks)  # one log chunk at most, in the slack
+                if active:
+                    flush_one(logbooks, min(n.ready_ns for n in active) - clock())  # one chunk at most, in the slack
                 if progress is not None:
                     progress(max(n.t_done_ns for n in self.nodes))
         finally:

@@ -53,7 +53,7 @@ import logging
 import select
 import time
 from collections import Counter
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -71,7 +71,7 @@ from bridge.runtime.os_rt import (
 )
 from bridge.runtime.streams import ArrivalStamp, LatestValueStore
 from bridge.transports.reconnect import ReconnectingBus
-from firmware_sim.base import Device, DeviceState
+from firmware_sim.base import Device, DeviceState, LogBook
 from protocols.frames import (
     SEVERITY_FATAL,
     Fault,
@@ -86,8 +86,22 @@ log = logging.getLogger("hilbridge.realtime")
 #: Shortest default cycle (ns): per-cycle overhead (waking, draining, numpy calls) is ~100 µs.
 MIN_CYCLE_NS = 1_000_000
 #: A log chunk (16 KiB: :data:`firmware_sim.base.LOG_CHUNK_BYTES_REALTIME`) is written after a
-#: cycle only when at least this long is left before the next one (ns); it takes ~0.1-0.3 ms.
+#: cycle only when at least this long is left before the next one (ns) …
 FLUSH_SLACK_NS = 400_000
+#: … and only a table whose chunk is expected to end this long before the next cycle (ns:
+#: the wake-up and the spin). A chunk takes 0.1-0.9 ms here (its derived columns, one write
+#: per column), the PMAC's 37-column loop table the longest; each table's own writes are
+#: timed (:meth:`firmware_sim.base.LogBook.flush_due`).
+FLUSH_MARGIN_NS = 100_000
+
+
+def flush_one(books: Sequence[LogBook], left_ns: int) -> bool:
+    """Write one due log chunk of ``books`` that fits in ``left_ns`` before the next cycle (the
+    real-time slack's work); False when none is due or none fits."""
+    if left_ns <= FLUSH_SLACK_NS:
+        return False
+    budget = left_ns - FLUSH_MARGIN_NS
+    return any(book.flush_due(budget) for book in books)
 #: Sleep until this long before a deadline, then spin (ns): a sleep with 1 µs timer
 #: slack wakes within ~50 µs on an idle core of this VM.
 DEFAULT_SPIN_NS = 50_000
@@ -532,10 +546,9 @@ class RealtimeRuntime(NodeRuntime):
                 self._wait_until(self.ready_ns)
                 self.cycle(clock())
                 collect_young()  # in the slack after the cycle's work, never a full pass
-                if self.ready_ns - clock() > FLUSH_SLACK_NS:
-                    # likewise: one log chunk at most, when it fits before the next cycle (the
-                    # traffic log's too: a 1 MiB chunk of it took 3-9 ms inside a cycle)
-                    any(book.flush_due() for book in books)
+                # likewise: one log chunk at most, when it fits before the next cycle (the
+                # traffic log's too: a 1 MiB chunk of it took 3-9 ms inside a cycle)
+                flush_one(books, self.ready_ns - clock())
                 if progress is not None:
                     progress(self.t_done_ns)
                 if self.should_stop():
