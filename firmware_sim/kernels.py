@@ -43,6 +43,7 @@ compiles without keeping the result.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import sys
@@ -111,6 +112,26 @@ def _compiled(fn: F) -> F:
     return fn
 
 
+#: The kernels the devices call from Python (the others are called only by kernels).
+_ENTRY_POINTS = ("machine_anchors", "machine_chunk", "daq_block")
+
+
+def interruptible(kernel: F) -> F:
+    """``kernel`` with a KeyboardInterrupt raised as one: Ctrl-C, or the SIGTERM a recording run
+    turns into one, that arrives while a compiled kernel returns leaves numba's dispatcher as a
+    ``SystemError`` ("returned a result with an exception set") caused by the interrupt."""
+    @functools.wraps(kernel)
+    def call(*args: Any) -> Any:
+        try:
+            return kernel(*args)
+        except SystemError as exc:
+            if isinstance(exc.__cause__, KeyboardInterrupt):
+                raise exc.__cause__ from None
+            raise
+
+    return call  # type: ignore[return-value]  # same signature as ``kernel``
+
+
 def _load() -> bool:
     """Import numba and compile (or load from the cache) every kernel, once per process."""
     if _state[0] is None:
@@ -122,6 +143,8 @@ def _load() -> bool:
             for name in _KERNELS:  # callees resolve these globals when their caller compiles
                 g[name] = numba.njit(cache=True, nogil=True, error_model="numpy")(g[name])
             _warm()
+            for name in _ENTRY_POINTS:  # after the kernels that call each other were compiled
+                g[name] = interruptible(g[name])
         _state[0] = ok
     return bool(_state[0])
 

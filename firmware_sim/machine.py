@@ -82,7 +82,7 @@ from firmware_sim.cutting import (
 )
 from firmware_sim.design_cache import memoised
 from firmware_sim.dsp import NormalStream
-from firmware_sim.plant import zoh_terms
+from firmware_sim.plant import expm1_libm, zoh_terms
 from protocols.frames import Command, Conditions, Control, Event
 from protocols.wires import Harness, WireKind
 
@@ -678,7 +678,7 @@ class Machine(Device):
             plans = (np.array([s[5][0] for s in segs], dtype=np.intp), np.array([s[5][1] for s in segs], dtype=np.intp),
                      np.array([s[5][2] for s in segs]))
         if self.p_positive:
-            e1 = np.expm1(h * self.neg_p) * (-self.inv_p)
+            e1 = expm1_libm(h * self.neg_p) * (-self.inv_p)  # the kernel's expm1, bit for bit
             e2 = (h - e1) * self.inv_p
         else:
             _, e1, e2 = zoh_terms(self.p_axis, h)

@@ -79,6 +79,17 @@ class SlidePlant:
         return a, b, np.array([[1.0, 0.0]]), np.array([[0.0]])
 
 
+_EXPM1_LIBM = np.frompyfunc(math.expm1, 1, 1)
+
+
+def expm1_libm(x: ArrayF) -> ArrayF:
+    """e^x − 1 elementwise by the C library's ``expm1``, the one the compiled kernels call
+    (numba lowers ``math.expm1`` to it). numpy's own ``np.expm1`` is vectorised since numpy 2.3
+    and differs from it in the last bit for some arguments, which would part the numpy path
+    from the kernels (firmware_sim/kernels.py: both paths give bit-identical logs)."""
+    return np.asarray(_EXPM1_LIBM(x), dtype=np.float64)
+
+
 def zoh_terms(pole_per_s: float | ArrayF, h_s: npt.ArrayLike) -> tuple[ArrayF, ArrayF, ArrayF]:
     """(e^(−p·h), E1(h), E2(h)) of the exact ZOH solution, elementwise, for h >= 0 s.
 

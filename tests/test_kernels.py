@@ -195,3 +195,25 @@ def test_bad_backend_name_is_one_line_and_falls_back() -> None:
 def test_select_rejects_unknown_path() -> None:
     with pytest.raises(ValueError, match="not 'numba' or 'numpy'"):
         kernels.select("fortran")
+
+
+def test_an_interrupt_during_a_kernel_call_is_an_interrupt() -> None:
+    """A signal's KeyboardInterrupt that numba's dispatcher wraps in a SystemError (its cause)
+    comes out as the KeyboardInterrupt (a recording run then closes its file: exit 130, not
+    'unexpected SystemError'); any other SystemError is left as it is."""
+    def interrupted() -> None:
+        try:
+            raise KeyboardInterrupt("signal SIGTERM")
+        except KeyboardInterrupt as cause:
+            raise SystemError("CPUDispatcher(<function machine_chunk>) returned a result with an exception set") \
+                from cause
+
+    with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
+        kernels.interruptible(interrupted)()
+
+    def broken() -> None:
+        raise SystemError("something else")
+
+    with pytest.raises(SystemError, match="something else"):
+        kernels.interruptible(broken)()
+    assert kernels.interruptible(lambda a, b: a + b)(2, 3) == 5
