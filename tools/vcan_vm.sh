@@ -125,6 +125,10 @@ guest_main() {
 	# The guest's / is read-only and /tmp is a tmpfs overlay (gone at power-off).
 	export HILBRIDGE_REQUIRE_VCAN=1 PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1
 	export TMPDIR=/tmp MPLCONFIGDIR=/tmp/matplotlib MPLBACKEND=Agg
+	# The devices' numpy path (bit-identical to the compiled kernels): under software emulation
+	# numba's import, LLVM's start and the kernels' compilation (its cache is not usable on the
+	# read-only checkout) kept a node from starting for over 85 s, past the rig's boot allowance.
+	export HILBRIDGE_KERNELS=${HILBRIDGE_KERNELS:-numpy}
 	cd "$ROOT"
 	echo run >"$OUT/guest.stage"
 	local rc=0 t0=$SECONDS
