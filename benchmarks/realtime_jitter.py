@@ -166,7 +166,7 @@ def main() -> int:
               f"{pmac['jitter_us']['p99']} us (target <= 200), t_done {out['pmac']['t_done_s']:.3f} of "
               f"{args.seconds:g} s")
     if args.json is not None:
-        args.json.write_text(json.dumps({"hub": hub_os, "machine_cpu": steal,
+        args.json.write_text(json.dumps({"hub": hub_os, "host_steal": steal,
                                          **{n: s["realtime"] for n, s in out.items()}}, indent=1) + "\n")
     return 1 if faults and args.kill_daq_at is None else 0
 
