@@ -119,14 +119,18 @@ _ENTRY_POINTS = ("machine_anchors", "machine_chunk", "daq_block")
 def interruptible(kernel: F) -> F:
     """``kernel`` with a KeyboardInterrupt raised as one: Ctrl-C, or the SIGTERM a recording run
     turns into one, that arrives while a compiled kernel returns leaves numba's dispatcher as a
-    ``SystemError`` ("returned a result with an exception set") caused by the interrupt."""
+    ``SystemError`` ("returned a result with an exception set"), caused by as many more of them
+    as numba's calls inside had (``_numba_unpickle``), the first caused by the interrupt."""
     @functools.wraps(kernel)
     def call(*args: Any) -> Any:
         try:
             return kernel(*args)
         except SystemError as exc:
-            if isinstance(exc.__cause__, KeyboardInterrupt):
-                raise exc.__cause__ from None
+            cause: BaseException | None = exc.__cause__
+            while isinstance(cause, SystemError):  # numba's own calls inside wrap it again, each
+                cause = cause.__cause__
+            if isinstance(cause, KeyboardInterrupt):
+                raise cause from None
             raise
 
     return call  # type: ignore[return-value]  # same signature as ``kernel``

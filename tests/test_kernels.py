@@ -201,12 +201,15 @@ def test_an_interrupt_during_a_kernel_call_is_an_interrupt() -> None:
     """A signal's KeyboardInterrupt that numba's dispatcher wraps in a SystemError (its cause)
     comes out as the KeyboardInterrupt (a recording run then closes its file: exit 130, not
     'unexpected SystemError'); any other SystemError is left as it is."""
-    def interrupted() -> None:
+    def interrupted() -> None:  # the chain a timer signal gave in a run (numba 0.68)
         try:
-            raise KeyboardInterrupt("signal SIGTERM")
-        except KeyboardInterrupt as cause:
+            try:
+                raise KeyboardInterrupt("signal SIGTERM")
+            except KeyboardInterrupt as cause:
+                raise SystemError("<function _numba_unpickle> returned a result with an exception set") from cause
+        except SystemError as inner:
             raise SystemError("CPUDispatcher(<function machine_chunk>) returned a result with an exception set") \
-                from cause
+                from inner
 
     with pytest.raises(KeyboardInterrupt, match="SIGTERM"):
         kernels.interruptible(interrupted)()
