@@ -442,9 +442,14 @@ def _count(results: Results, ok: Callable[[Mapping[str, Mapping[str, Any]]], boo
     return f"{sum(bool(ok(results[s])) for s in seeds)} of {len(seeds)} seeds"
 
 
+def _ptm(R: Mapping[str, Mapping[str, Any]], run: str) -> float:
+    """Peak-to-mean of the machine's own F_z (deepest tenth of the slot), one run."""
+    return _e(R[run], "true_peak_n") / _e(R[run], "true_mean_n")
+
+
 def _ratio(R: Mapping[str, Mapping[str, Any]], run: str) -> float:
     """Multiplication factor over the peak-to-mean of the machine's own F_z, one run."""
-    return _s(R[run], "multiplication_factor") / (_e(R[run], "true_peak_n") / _e(R[run], "true_mean_n"))
+    return _s(R[run], "multiplication_factor") / _ptm(R, run)
 
 
 def _per_n(R: Mapping[str, Mapping[str, Any]], soft: str, base: str) -> float:
@@ -470,8 +475,13 @@ def _lag_deg(tau_s: float, w_rad_s: float) -> float:
     return math.degrees(math.atan(w_rad_s * tau_s))
 
 
-#: the sine programs' angular frequencies along the groove (rad/s): one and two periods in 12 s
-SINE_W_RAD_S = {"sine1": 2 * math.pi / 12.0, "sine2": 4 * math.pi / 12.0}
+def _sine_w_rad_s() -> dict[str, float]:
+    """The sine programs' angular frequencies in time (rad/s): one and two periods over the
+    groove's length at the programs' feed (firmware_sim.motion's defaults)."""
+    from firmware_sim.motion import FEED_MM_PER_MIN, GROOVE_LENGTH_MM
+
+    groove_s = GROOVE_LENGTH_MM / FEED_MM_PER_MIN * 60.0
+    return {"sine1": 2 * math.pi / groove_s, "sine2": 4 * math.pi / groove_s}
 
 
 # --- why a target is not met: each from the runs, the rerun without the cause beside it ---------
@@ -535,7 +545,7 @@ def _why_sine1(res: Results) -> str:
             f"{_over(res, lambda R: _err(R, 'sine1_defl_noform'), 'sine1_defl_noform', unit='µm')} and the slot at "
             f"{_over(res, lambda R: _err(R, 'lin_defl_noform'), 'lin_defl_noform', unit='µm')}: the emulator has no "
             "source of error that the sine profile adds besides the filters' lag "
-            f"({_lag_deg(_tau_s(), SINE_W_RAD_S['sine1']):.0f}° at {SINE_W_RAD_S['sine1']:.2f} rad/s, the rows "
+            f"({_lag_deg(_tau_s(), _sine_w_rad_s()['sine1']):.0f}° at {_sine_w_rad_s()['sine1']:.2f} rad/s, the rows "
             "below) and the z axis, which tracks the profile within a fraction of a µm (the z-transient rows). "
             "The thesis's larger sine errors come from z-axis transients that cannot be identified from the "
             "surviving text (§5.6.2; Figs. 50–51 are captions only), so whether the sine beats the slot is "
@@ -586,13 +596,13 @@ def rows() -> list[Row]:
             lambda R: {"mf": _s(R["lin_pmaconly_back"], "multiplication_factor")}, lambda S: S.f("mf", 2)))
     add(Row("peak-to-mean of the machine's own F_z trace (deepest tenth)", "— (the factor's premise, §5.2.1)",
             "≈ factor, within 10 %", cmd("lin_pmaconly"), ("lin_pmaconly",),
-            lambda R: {"ptm": _e(R["lin_pmaconly"], "true_peak_n") / _e(R["lin_pmaconly"], "true_mean_n"),
+            lambda R: {"ptm": _ptm(R, "lin_pmaconly"),
                        "mf": _s(R["lin_pmaconly"], "multiplication_factor")},
             lambda S: S.f("ptm", 2), lambda q: abs(q["mf"] / q["ptm"] - 1) <= 0.10, _why_ptm))
     add(Row("… without the surface form (`workpiece.form_pv_um=0`): factor and peak-to-mean", "—", "",
             cmd("lin_pmaconly_noform"), ("lin_pmaconly_noform",),
             lambda R: {"mf": _s(R["lin_pmaconly_noform"], "multiplication_factor"),
-                       "ptm": _e(R["lin_pmaconly_noform"], "true_peak_n") / _e(R["lin_pmaconly_noform"], "true_mean_n")},
+                       "ptm": _ptm(R, "lin_pmaconly_noform")},
             lambda S: f"factor {S.f('mf', 2)}, peak-to-mean {S.f('ptm', 2)}"))
     add(Row("uncompensated linear groove: max error", "~25–27 µm", "20–35 µm", cmd("lin_none"), ("lin_none",),
             lambda R: {"e": _err(R, "lin_none")}, lambda S: S.f("e", 1, "µm"), lambda q: 20 <= q["e"] <= 35,
@@ -1094,7 +1104,7 @@ def reading(results: Results) -> list[str]:
     if need <= set(results[min(results)]):
         tau_s = _tau_s()
         parts = []
-        for k, w in SINE_W_RAD_S.items():
+        for k, w in _sine_w_rad_s().items():
             parts.append(f"{err(f'{k}_defl'):.1f} µm ({_lag_deg(tau_s, w):.0f}° of filter lag at "
                          f"{w:.2f} rad/s; {err(f'{k}_defl_nofilter'):.1f} µm without the filters, "
                          f"{err(f'{k}_defl_noform'):.1f} µm without the surface form)")

@@ -93,15 +93,6 @@ FLUSH_SLACK_NS = 400_000
 #: per column), the PMAC's 37-column loop table the longest; each table's own writes are
 #: timed (:meth:`firmware_sim.base.LogBook.flush_due`).
 FLUSH_MARGIN_NS = 100_000
-
-
-def flush_one(books: Sequence[LogBook], left_ns: int) -> bool:
-    """Write one due log chunk of ``books`` that fits in ``left_ns`` before the next cycle (the
-    real-time slack's work); False when none is due or none fits."""
-    if left_ns <= FLUSH_SLACK_NS:
-        return False
-    budget = left_ns - FLUSH_MARGIN_NS
-    return any(book.flush_due(budget) for book in books)
 #: Sleep until this long before a deadline, then spin (ns): a sleep with 1 µs timer
 #: slack wakes within ~50 µs on an idle core of this VM.
 DEFAULT_SPIN_NS = 50_000
@@ -129,6 +120,15 @@ CONTROLLER_STATES = {
     0x10: "rx-passive", 0x20: "tx-passive", 0x40: "active-again",
 }
 CAN_ERR_BUSOFF = 0x040
+
+
+def flush_one(books: Sequence[LogBook], left_ns: int) -> bool:
+    """Write one due log chunk of ``books`` that fits in ``left_ns`` before the next cycle (the
+    real-time slack's work); False when none is due or none fits."""
+    if left_ns <= FLUSH_SLACK_NS:
+        return False
+    budget = left_ns - FLUSH_MARGIN_NS
+    return any(book.flush_due(budget) for book in books)
 
 
 def node_number(name: str) -> int:
