@@ -657,8 +657,8 @@ def rows() -> list[Row]:
         add(Row(f"predicted depth on the PMAC alone (§5.2.1: filtered F_z × factor → Fig. 2), {label}",
                 "14 → 8 µm (43 % less); ~1 of 35 runs acceptable", "20–70 % less" if judged else "", cmd(n),
                 ("lin_none", n),
-                lambda R, n=n: {"e0": _err(R, "lin_none"), "e": _err(R, n), "red": 100 * (1 - _err(R, n) / _err(R, "lin_none")),
-                                "faults": float(len(R[n]["summary"]["faults"]))},
+                _bound(lambda R, n: {"e0": _err(R, "lin_none"), "e": _err(R, n), "red": 100 * (1 - _err(R, n) / _err(R, "lin_none")),
+                                     "faults": float(len(R[n]["summary"]["faults"]))}, n),
                 lambda S: f"{S.f('e0', 1)} → {S.f('e', 1, 'µm')}, {S.f('red', 0, '% less')}; "
                           f"{S.f('faults', 0)} fault frames",
                 (lambda q: 20 <= q["red"] <= 70) if judged else None, _why_depthpmac if judged else None))
@@ -679,37 +679,37 @@ def rows() -> list[Row]:
     for k, label in (("sine1", "one-period sine"), ("sine2", "two-period sine")):
         add(Row(f"{label}: compensated max error (uncompensated)", "larger than the slot", "larger than slot",
                 cmd(f"{k}_defl"), (f"{k}_defl", f"{k}_none", "lin_defl"),
-                lambda R, k=k: {"e": _err(R, f"{k}_defl"), "u": _err(R, f"{k}_none"), "l": _err(R, "lin_defl")},
+                _bound(lambda R, k: {"e": _err(R, f"{k}_defl"), "u": _err(R, f"{k}_none"), "l": _err(R, "lin_defl")}, k),
                 lambda S: f"{S.f('e', 1, 'µm')} ({S.f('u', 1, 'µm')}); slot {S.f('l', 1, 'µm')}",
                 lambda q: q["e"] > q["l"], _why_sine1 if k == "sine1" else None))
         add(Row(f"{label}: without the first-order filters (§5.6.3)", "smaller error", "", cmd(f"{k}_defl_nofilter"),
                 (f"{k}_defl", f"{k}_defl_nofilter"),
-                lambda R, k=k: {"e": _err(R, f"{k}_defl_nofilter"),
-                                "share": 100 * (1 - _err(R, f"{k}_defl_nofilter") / _err(R, f"{k}_defl"))},
+                _bound(lambda R, k: {"e": _err(R, f"{k}_defl_nofilter"),
+                                     "share": 100 * (1 - _err(R, f"{k}_defl_nofilter") / _err(R, f"{k}_defl"))}, k),
                 lambda S: f"{S.f('e', 1, 'µm')}: filter-lag share {S.f('share', 0, '%')}"))
         add(Row(f"{label}: without the surface form (§5.5.2, Fig. 40)", "—", "", cmd(f"{k}_defl_noform"),
                 (f"{k}_defl", f"{k}_defl_noform"),
-                lambda R, k=k: {"e": _err(R, f"{k}_defl_noform"),
-                                "share": 100 * (1 - _err(R, f"{k}_defl_noform") / _err(R, f"{k}_defl"))},
+                _bound(lambda R, k: {"e": _err(R, f"{k}_defl_noform"),
+                                     "share": 100 * (1 - _err(R, f"{k}_defl_noform") / _err(R, f"{k}_defl"))}, k),
                 lambda S: f"{S.f('e', 1, 'µm')}: surface share {S.f('share', 0, '%')}"))
     for n, label, fig in (("air_lin", "linear", "Fig. 50"), ("air_sine2", "two-period sine", "Fig. 51")):
         add(Row(f"z-axis transients, {label} profile, non-cutting (§5.6.2)", f"{fig} (its scale is lost)", "",
-                cmd(n), (n,), lambda R, n=n: {"mx": _e(R[n], "z_ferr_max_um"), "rms": _e(R[n], "z_ferr_rms_um")},
+                cmd(n), (n,), _bound(lambda R, n: {"mx": _e(R[n], "z_ferr_max_um"), "rms": _e(R[n], "z_ferr_rms_um")}, n),
                 lambda S: f"z following error max {S.f('mx', 2, 'µm')}, rms {S.f('rms', 2, 'µm')}"))
     for groove, k in (("linear", "lin"), ("one-period sine", "sine1"), ("two-period sine", "sine2")):
         add(Row(f"repeatability (§5.4): tool 1 vs tool 2, {groove}, deflection compensation",
                 "tool 1's errors below tool 2's (Figs. 35–37)", "tool 1 below tool 2", cmd(f"{k}_defl_tool2"),
                 (f"{k}_defl", f"{k}_defl_tool2"),
-                lambda R, k=k: {"a": _err(R, f"{k}_defl"), "b": _err(R, f"{k}_defl_tool2")},
+                _bound(lambda R, k: {"a": _err(R, f"{k}_defl"), "b": _err(R, f"{k}_defl_tool2")}, k),
                 lambda S: f"max error {S.f('a', 1)} (tool 1) vs {S.f('b', 1, 'µm')} (tool 2)",
                 lambda q: q["a"] < q["b"]))
     for run, base, table in (("lin_none_heavy", "lin_none", "4"), ("lin_defl_heavy", "lin_defl", "5")):
         add(Row(f"Table {table}: integral term and servo voltage vs profile, and with a z slide the cutting "
                 "force cannot move (100× mass)", "−0.29 / +0.05" if table == "4" else "−0.30 / +0.02",
                 "|r| falls (the cause)", cmd(run), (base, run),
-                lambda R, run=run, base=base: {
+                _bound(lambda R, run, base: {
                     "i": R[base]["extra"]["correlation"]["i_error"], "v": R[base]["extra"]["correlation"]["servo_voltage"],
-                    "ih": R[run]["extra"]["correlation"]["i_error"], "vh": R[run]["extra"]["correlation"]["servo_voltage"]},
+                    "ih": R[run]["extra"]["correlation"]["i_error"], "vh": R[run]["extra"]["correlation"]["servo_voltage"]}, run, base),
                 lambda S: f"r_I {S.f('i', 2)}, r_V {S.f('v', 2)} → heavy slide r_I {S.f('ih', 2)}, r_V {S.f('vh', 2)}",
                 lambda q: abs(q["ih"]) < abs(q["i"]) and abs(q["vh"]) < abs(q["v"])))
     add(Row("old vs improved maximum capture (compensated)", "improved: better profile (Fig. 47)",
@@ -874,6 +874,12 @@ def _mark(ok: bool | None) -> str:
     return "" if ok is None else ("✅" if ok else "❌")
 
 
+def _bound(fn: Callable[..., Quantities], *names: Any) -> Callable[[Mapping[str, Mapping[str, Any]]], Quantities]:
+    """``fn(R, *names)`` as a measure of one seed's runs ``R``, its run names bound now (a lambda
+    in a loop would see the loop's last ones)."""
+    return lambda R: fn(R, *names)
+
+
 def _across(results: Results, fn: Callable[[Mapping[str, Mapping[str, Any]]], Quantities],
             needs: Sequence[str]) -> Spread | None:
     per = [fn(results[s]) for s in sorted(results) if all(n in results[s] for n in needs)]
@@ -967,8 +973,8 @@ def sampling_table(results: Results) -> list[str]:
         lines.append(f"| PMAC 752 Hz max-hold | 4.5 | {sp.f('c', 1, '%')} | — | `{cmd('lin_pmaconly')}` |")
     for hz in rates:
         n = f"rate_defl_{hz}"
-        sp = _across(results, lambda R, n=n: {"c": 100 * _e(R[n], "daq_captured_n") / _e(R[n], "true_peak_n"),
-                                              "e": _err(R, n)}, (n,))
+        sp = _across(results, _bound(lambda R, n: {"c": 100 * _e(R[n], "daq_captured_n") / _e(R[n], "true_peak_n"),
+                                                     "e": _err(R, n)}, n), (n,))
         assert sp is not None
         lines.append(f"| DAQ {hz} Hz | {hz * 60 / 10000:.1f} | {sp.f('c', 1, '%')} | {sp.f('e', 1, 'µm')} | "
                      f"`{cmd(n)}` |")
@@ -1003,10 +1009,10 @@ def run_summaries(results: Results) -> list[str]:
              "| run | max error µm | rms µm | pred. δ µm | meas. δ µm | wall s (mean) |", "|---|---|---|---|---|---|"]
     names = sorted({n for s in results for n in results[s]})
     for n in names:
-        sp = _across(results, lambda R, n=n: {"e": _err(R, n), "r": _s(R[n], "rms_error_um"),
-                                              "p": _s(R[n], "max_predicted_deflection_um"),
-                                              "m": _s(R[n], "max_measured_deflection_um"),
-                                              "w": _s(R[n], "wall_time_s")}, (n,))
+        sp = _across(results, _bound(lambda R, n: {"e": _err(R, n), "r": _s(R[n], "rms_error_um"),
+                                                     "p": _s(R[n], "max_predicted_deflection_um"),
+                                                     "m": _s(R[n], "max_measured_deflection_um"),
+                                                     "w": _s(R[n], "wall_time_s")}, n), (n,))
         assert sp is not None
         lines.append(f"| {n} | {sp.f('e', 2)} | {sp.f('r', 2)} | {sp.f('p', 2)} | {sp.f('m', 2)} | "
                      f"{sp.mean['w']:.1f} |")
