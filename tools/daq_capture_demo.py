@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import sys
+from collections.abc import Mapping
 from pathlib import Path
 
 import numpy as np
@@ -101,7 +102,7 @@ def cutoff_study(quiet: bool = False) -> tuple[dict[tuple[int, float, bool], flo
 
 
 def run_daq(force_n: ArrayF, sample_hz: float, values: dict[str, float | str | bool],
-            duration_s: float) -> tuple[dict[str, ArrayF], Daq]:
+            duration_s: float) -> tuple[Mapping[str, ArrayF], Daq]:
     """The whole Daq device on a 10 kHz force record (machine side), in 1 ms advance steps."""
     h = thesis_harness(daq_sample_hz=sample_hz)
     volts = Converter16().quantize(np.stack([0 * force_n, 0 * force_n, force_n / h.wire("force").units_per_volt], 1))

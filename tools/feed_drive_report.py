@@ -58,7 +58,7 @@ from firmware_sim.feed_drive import FeedDrive
 from protocols.feed_drive_wires import feed_drive_harness
 
 LABEL = {"milling": "tuned for milling (K_PP 40, K_PV 60)", "forming": "tuned for ASPIF (K_PP 4, K_PV 15)"}
-Logs = dict[str, np.ndarray]
+Logs = Mapping[str, np.ndarray]
 #: One step per run (set by main; the runs take 1–3 s each).
 BAR: Any = None
 

@@ -23,7 +23,7 @@ from protocols.busload import bus_loads, format_budget, frame_bits, frame_time_s
 from protocols.dbc import cycle_time_ms, frame_format, generate_dbc  # noqa: E402
 from protocols.decode import EVENT_ENUMS, EVENT_LAYOUTS  # noqa: E402
 from protocols.frames import EVENT_FIELDS, EventCodec, StreamCodec  # noqa: E402
-from protocols.wires import Harness, thesis_harness  # noqa: E402
+from protocols.wires import EventFrame, Harness, StreamWire, thesis_harness  # noqa: E402
 
 DOC = REPO / "docs" / "protocol.md"
 DBC = REPO / "protocols" / "hilbridge.dbc"
@@ -120,7 +120,8 @@ def _force_note(h: Harness) -> str:
 
 def _dbc_table(h: Harness) -> str:
     rows = []
-    for x in (*h.wires, *h.events):
+    items: list[StreamWire | EventFrame] = [*h.wires, *h.events]
+    for x in items:
         period = cycle_time_ms(x)
         rows.append([f"`{x.name}`", x.bus, frame_format(x), "-" if period is None else f"{period:.6g}"])
     files = ", ".join(f"`{p.relative_to(REPO).as_posix()}`" for p in dbc_files(h))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import importlib
 import json
 import platform
 import sys
@@ -38,11 +39,14 @@ _SIMD = ("SSE42", "AVX", "AVX2", "FMA3", "AVX512F", "AVX512_SKX", "X86_V2", "X86
 
 def _simd() -> list[str]:
     """The features of _SIMD numpy found and uses on this machine."""
-    try:
-        from numpy._core._multiarray_umath import __cpu_features__  # type: ignore[import-not-found]
-    except ImportError:  # numpy 1.x
-        from numpy.core._multiarray_umath import __cpu_features__  # type: ignore[import-not-found,no-redef]
-    return [k for k in _SIMD if __cpu_features__.get(k)]
+    features: dict[str, bool] = {}
+    for module in ("numpy._core._multiarray_umath", "numpy.core._multiarray_umath"):  # numpy 2.x, 1.x
+        try:
+            features = importlib.import_module(module).__cpu_features__
+            break
+        except (ImportError, AttributeError):
+            continue
+    return [k for k in _SIMD if features.get(k)]
 
 
 def measure(duration_s: float = 0.25) -> dict[str, Any]:
