@@ -17,7 +17,7 @@ import pytest
 from bridge.runtime.node import InputTimeout, NodeError, NodeRuntime
 from bridge.runtime.schedulers import run_cooperative
 from firmware_sim.base import Device, DeviceState, Inputs, Outputs, Params, pin_in, pin_out
-from protocols.frames import Command, Control, Mode
+from protocols.frames import Command, Control, Mode, NodeState
 from protocols.wires import BusSpec, EventFrame, EventKind, Harness, StreamWire, WireKind
 
 
@@ -196,3 +196,26 @@ def test_unknown_id_and_short_frame_are_reported_and_nothing_else_changes() -> N
     finally:
         a.shutdown()
         b.shutdown()
+
+
+def test_next_output_and_the_sources_needed_to_reach_it() -> None:
+    """A node needs a producer's frames before its next frame can leave only while that
+    producer's horizon is short of the frame's end; an ended producer is needed no more."""
+    full = make_harness()
+    # without the plant's heartbeat (the first one is due at t = 0, before any frame)
+    h = Harness(buses=full.buses, wires=full.wires,
+                events=tuple(e for e in full.events if e.name != "heartbeat_plant"))
+    with can.Bus(interface="virtual", channel="next_output") as bus:
+        rp = NodeRuntime(Plant(Params(()), h), h, {"b": bus})
+        # pos: 1 kHz, 4 samples per frame -> the first frame is out once samples 0..3 are (t > 3 ms)
+        assert rp.next_output_ns() == 3_000_001
+        # cmd holds nothing yet (horizon 100 us): the controller is needed, by its stream and its promise
+        assert rp.needed_sources() == {("ctl", "b")}
+        rp.end_producer("ctl", 0, NodeState.STOPPED)
+        assert rp.needed_sources() == set()
+    with can.Bus(interface="virtual", channel="next_output") as bus:
+        rc = NodeRuntime(Controller(Params(()), full), full, {"b": bus})
+        # its heartbeat at t = 0 comes first; then cmd (500 Hz, 1 sample per frame) at t = 0 too
+        assert rc.next_output_ns() == 1
+        # pos's horizon (3.1 ms of latency) is past it: nothing is needed to get there
+        assert rc.needed_sources() == set()

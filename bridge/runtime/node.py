@@ -621,6 +621,23 @@ class NodeRuntime(Inputs, Outputs):
             for b in batching:
                 b.end_batch()
 
+    def next_output_ns(self) -> int:
+        """How far the device must advance before anything new leaves this node: the end of
+        the next frame of any output wire, or the next heartbeat (ns)."""
+        t = self._next_hb_ns + 1 if f"heartbeat_{self.name}" in self._event_codecs else INF
+        for o in self.outputs.values():
+            # frames are flushed after every step: the next one ends at sample next_index + spf − 1
+            t = min(t, (o.next_index + o.samples_per_frame - 1) * o.period_ns + 1)
+        return t
+
+    def needed_sources(self) -> set[tuple[str, str]]:
+        """The (producer, logical bus) pairs, producers still running, whose frames this node
+        needs before it can reach :meth:`next_output_ns` (an advance short of it sends nothing)."""
+        target = self.next_output_ns()
+        need = {(s.wire.producer, s.wire.bus) for s in self.inputs.values() if s.horizon_ns() < target}
+        need.update(k for k, lat in self._promisers.items() if self._promise_ns[k] + lat < target)
+        return {k for k in need if k[0] not in self._ended}
+
     def _heartbeat(self, state: NodeState, t_ns: int) -> None:
         name = f"heartbeat_{self.name}"
         if name not in self._event_codecs:
@@ -846,6 +863,15 @@ class NodeRuntime(Inputs, Outputs):
         by_fd = dict(zip(fds, self.links, strict=True))
         fd_of = {id(link): fd for fd, link in by_fd.items()}
         quiet = 0  # consecutive waits that timed out: then read every bus
+        # Several buses: after a step, the frames we need next may come on more than one of them
+        # (the DAQ: the PMAC's promise on control, the machine's force on sensor), from senders
+        # that answer one after the other. Sleeping on the bus whose frames let us move last
+        # time (``mover``) is one wake-up a step instead of one per bus; the frames on the
+        # others wait in their sockets and are read with it.
+        carries = {fd: {(item.producer, bus_name) for bus_name, item in link.table.values()}
+                   for fd, link in by_fd.items()}
+        mover: int | None = None
+        woke_on: int | None = None
         for link in self.links:
             self.drain(link)  # what arrived during the barrier
         while not self.finished:
@@ -854,18 +880,27 @@ class NodeRuntime(Inputs, Outputs):
             if not moved:
                 moved = self._null_message()
             if moved:
+                mover = woke_on if woke_on is not None else mover
+                woke_on = None
                 self._last_progress = self.clock()
                 if progress is not None:
                     progress(self.t_done_ns)
                 continue
+            woke_on = None
             _, _, bus_name = self._horizon()
-            wait_on = [fd_of[id(self._link_named(bus_name))]] if bus_name is not None and not quiet else fds
+            if quiet or bus_name is None:
+                wait_on = fds
+            elif mover is not None and not self._null_messages and self._needed_elsewhere(mover, carries):
+                wait_on = [mover]
+            else:
+                wait_on = [fd_of[id(self._link_named(bus_name))]]
             try:
                 readable = select.select(wait_on, [], [], 0.005)[0]
             except (OSError, ValueError):  # a bus closed under us: its recv says why
                 readable = fds
             quiet = 0 if readable else quiet + 1
             if readable and len(wait_on) < len(fds):
+                woke_on = wait_on[0]
                 readable = fds  # woken by what we wait for: read what the others brought as well
             for fd in readable:
                 link = by_fd[fd]
@@ -880,6 +915,13 @@ class NodeRuntime(Inputs, Outputs):
                 if got:
                     self._last_progress = self.clock()
             self.check_timeout()
+
+    def _needed_elsewhere(self, fd: int, carries: Mapping[int, set[tuple[str, str]]]) -> bool:
+        """True if bus ``fd`` carries a source we need before our next output, and another bus does too."""
+        need = self.needed_sources()
+        if not need & carries[fd]:
+            return False
+        return any(need & c for other, c in carries.items() if other != fd)
 
     def fault_report(self) -> list[dict[str, str]]:
         """What ended this node's run in a fault, in words: ``[{"source", "kind", "text"}]`` (empty if nothing).
