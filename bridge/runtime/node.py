@@ -855,9 +855,10 @@ class NodeRuntime(Inputs, Outputs):
 
     def _run_selecting(self, progress: Callable[[int], None] | None) -> None:
         """One wake-up per batch of the frames we wait for: advance as far as the inputs allow,
-        then sleep in ``select`` on the bus that carries what limits us (frames on the others
-        cannot let us move: they are read with it, or after 5 ms at the latest) and read each
-        readable bus once (one system call; a bus that holds more is readable again at once)."""
+        then sleep in ``select`` on the bus that carries what limits us, or on the bus that woke
+        us for the last step when what we need before our next frame comes on several (frames
+        on the others are read with it, or after 5 ms at the latest), and read each readable
+        bus once (one system call; a bus that holds more is readable again at once)."""
         fds = link_fds(self.links)
         assert fds is not None  # internal: chosen by run()
         by_fd = dict(zip(fds, self.links, strict=True))
@@ -867,7 +868,8 @@ class NodeRuntime(Inputs, Outputs):
         # (the DAQ: the PMAC's promise on control, the machine's force on sensor), from senders
         # that answer one after the other. Sleeping on the bus whose frames let us move last
         # time (``mover``) is one wake-up a step instead of one per bus; the frames on the
-        # others wait in their sockets and are read with it.
+        # others wait in their sockets and are read with it. Not for a node that sends null
+        # messages: its consumers need each partial step it can make.
         carries = {fd: {(item.producer, bus_name) for bus_name, item in link.table.values()}
                    for fd, link in by_fd.items()}
         mover: int | None = None
