@@ -39,6 +39,7 @@ import numpy as np
 import numpy.typing as npt
 
 from firmware_sim.base import ArrayF
+from firmware_sim.design_cache import memoised
 
 #: Fig. 2 quadratic fit d = A·F² + B·F (d in µm, F in N).
 FIG2_A_UM_PER_N2 = 0.7783
@@ -577,6 +578,21 @@ def _waveform_shape(
     geometry: ToolGeometry, material: Material, h_ref_um: float, max_depth_um: float,
     n_depth: int, n_angle: int, n_edge: int,
 ) -> ArrayF:
+    """The normalised force waveform table (n_depth, n_angle, 3), from the disk cache when it
+    holds one for these inputs (~0.2 s of every machine's start-up otherwise)."""
+    args = (geometry.radius_um, geometry.tilt_deg, geometry.tilt_azimuth_deg, geometry.wear_land_um,
+            material.chip_pressure_pa, material.flank_pressure_pa, material.rake_friction,
+            material.flank_friction, float(h_ref_um), float(max_depth_um), int(n_depth), int(n_angle), int(n_edge))
+    (out,) = memoised("waveform_shape", args, lambda: (_compute_waveform_shape(
+        geometry, material, h_ref_um, max_depth_um, n_depth, n_angle, n_edge),))
+    out.setflags(write=False)
+    return out
+
+
+def _compute_waveform_shape(
+    geometry: ToolGeometry, material: Material, h_ref_um: float, max_depth_um: float,
+    n_depth: int, n_angle: int, n_edge: int,
+) -> ArrayF:
     r = geometry.radius_um * 1e-6
     phi = math.radians(geometry.tilt_deg)
     az = math.radians(geometry.tilt_azimuth_deg)
@@ -613,5 +629,4 @@ def _waveform_shape(
         f_tool = -np.stack([cutting * v_hat[:, k] + thrust[k] for k in range(3)], axis=1)
         peak = f_tool[:, 2].max()
         out[i] = f_tool / peak if peak > 0 else 0.0
-    out.setflags(write=False)
     return out

@@ -84,3 +84,22 @@ def test_a_warm_cache_spares_the_scipy_signal_import(tmp_path: Path) -> None:
     runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, check=True)
             for _ in range(2)]
     assert [r.stdout.strip() for r in runs] == ["True", "False"]
+
+
+def test_force_waveform_table_from_the_cache_is_the_computed_one(cache: Path) -> None:
+    """The machine's force-waveform table comes from the file bit for bit, per tool and material:
+    another tilt is another entry, not the first one's table."""
+    from firmware_sim.cutting import Material, ToolGeometry, _compute_waveform_shape, _waveform_shape
+
+    for tilt in (25.0, 20.0):
+        geometry, material = ToolGeometry(tilt_deg=tilt), Material()
+        args = (geometry, material, 10.0, 60.0, 9, 32, 24)
+        ref = _compute_waveform_shape(*args)
+        _waveform_shape.cache_clear()
+        first = _waveform_shape(*args)  # computed, stored
+        _waveform_shape.cache_clear()
+        again = _waveform_shape(*args)  # from the file
+        assert first.tobytes() == ref.tobytes() and again.tobytes() == ref.tobytes()
+        assert again.shape == ref.shape and not again.flags.writeable
+    assert len(list(cache.glob("waveform_shape-*.npz"))) == 2
+    _waveform_shape.cache_clear()
