@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
+from firmware_sim.cutting import Material, ToolGeometry, _compute_waveform_shape, _waveform_shape
 from firmware_sim.dsp import SosFilter, butter_lowpass_sos, sosfilt_exact
 from firmware_sim.machine import Machine
 
@@ -89,8 +90,6 @@ def test_a_warm_cache_spares_the_scipy_signal_import(tmp_path: Path) -> None:
 def test_force_waveform_table_from_the_cache_is_the_computed_one(cache: Path) -> None:
     """The machine's force-waveform table comes from the file bit for bit, per tool and material:
     another tilt is another entry, not the first one's table."""
-    from firmware_sim.cutting import Material, ToolGeometry, _compute_waveform_shape, _waveform_shape
-
     for tilt in (25.0, 20.0):
         geometry, material = ToolGeometry(tilt_deg=tilt), Material()
         args = (geometry, material, 10.0, 60.0, 9, 32, 24)
