@@ -99,13 +99,6 @@ def stand_in(name: str, port: int, periods: int, pipe: Connection) -> None:
         bus.shutdown()
 
 
-def _thread_cpu_s(tid: int | None) -> float:
-    if tid is None:
-        return 0.0
-    fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def hub_chain(periods: int) -> dict[str, float]:
     """The three stand-ins through a hub in this process's background thread."""
     hub = HubServer(port=0)
@@ -124,13 +117,13 @@ def hub_chain(periods: int) -> dict[str, float]:
             if not pipe.poll(60.0):
                 raise SystemExit("hub_floor: a stand-in did not connect to the hub within 60 s")
             pipe.recv()
-        hub_cpu0 = _thread_cpu_s(hub.thread_id)
+        hub_cpu0 = hub.thread_cpu_s()
         t0 = time.perf_counter()
         for pipe in pipes.values():
             pipe.send("go")
         results = {name: pipe.recv() for name, pipe in pipes.items()}
         wall = time.perf_counter() - t0
-        hub_cpu = _thread_cpu_s(hub.thread_id) - hub_cpu0
+        hub_cpu = hub.thread_cpu_s() - hub_cpu0
         for p in procs:
             p.join(10)
     finally:

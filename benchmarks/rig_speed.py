@@ -41,16 +41,6 @@ from bridge.transports.hub import HubServer
 SERVO_HZ = 752.0
 
 
-def _thread_cpu_s(tid: int | None) -> float:
-    if tid is None:
-        return 0.0
-    try:
-        f = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return 0.0
-    return (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
-
-
 def _thread_vcsw(tid: int | None) -> int:
     if tid is None:
         return 0
@@ -72,7 +62,8 @@ def measure(transport: Transport, duration: float | None) -> dict[str, Any]:
         hub_address = ("127.0.0.1", hub.start())
     try:
         tid = hub.thread_id if hub is not None else None
-        hub_cpu0, hub_vcsw0 = _thread_cpu_s(tid), _thread_vcsw(tid)
+        hub_cpu0 = hub.thread_cpu_s() if hub is not None else 0.0
+        hub_vcsw0 = _thread_vcsw(tid)
         ch0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu0 = time.process_time()
         t0 = time.perf_counter()
@@ -81,7 +72,8 @@ def measure(transport: Transport, duration: float | None) -> dict[str, Any]:
         wall = time.perf_counter() - t0
         cpu_in_process = time.process_time() - cpu0
         ch1 = resource.getrusage(resource.RUSAGE_CHILDREN)
-        hub_cpu, hub_vcsw = _thread_cpu_s(tid) - hub_cpu0, _thread_vcsw(tid) - hub_vcsw0
+        hub_cpu = (hub.thread_cpu_s() if hub is not None else 0.0) - hub_cpu0
+        hub_vcsw = _thread_vcsw(tid) - hub_vcsw0
     finally:
         if hub is not None:
             hub.stop()

@@ -419,3 +419,24 @@ def test_the_token_file_must_exist_and_should_be_private(
     assert read_token(None) == TOKEN
     with pytest.raises(ValueError, match="16-256 printable ASCII"):
         HubServer(port=0, token="short")
+
+
+def test_the_hub_thread_reports_its_cpu_time() -> None:
+    """HubServer.thread_cpu_s: 0 before the loop runs, growing while it serves, 0 once it has ended."""
+    hub = HubServer(port=0)
+    assert hub.thread_cpu_s() == 0.0
+    port = hub.start()
+    try:
+        before = hub.thread_cpu_s()
+        with can.Bus(interface="hilbridge", channel="cpu", port=port) as a, \
+                can.Bus(interface="hilbridge", channel="cpu", port=port) as b:
+            for i in range(2000):
+                a.send(can.Message(arbitration_id=0x100, data=i.to_bytes(2, "little"), is_extended_id=False))
+            got = 0
+            while got < 2000 and b.recv(5.0) is not None:
+                got += 1
+        assert got == 2000
+        assert hub.thread_cpu_s() > before
+    finally:
+        hub.stop()
+    assert hub.thread_cpu_s() == 0.0

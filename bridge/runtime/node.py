@@ -228,6 +228,8 @@ class NodeRuntime(Inputs, Outputs):
             w.name: OutStream(w, StreamCodec(w), self.buses[w.bus]) for w in harness.outputs_of(self.name)
         }
         self._event_codecs = {e.name: EventCodec(e) for e in harness.events}
+        hb = f"heartbeat_{self.name}"
+        self._hb_frame = hb if hb in self._event_codecs else None  # our heartbeat, if the harness has one
         self._event_frames = {e.name: e for e in harness.events}
         self._my_events = {e.name for e in harness.events if self.name in e.consumers}
         # Producers whose events this node consumes: (producer, bus) -> latency of their events.
@@ -624,7 +626,7 @@ class NodeRuntime(Inputs, Outputs):
     def next_output_ns(self) -> int:
         """How far the device must advance before anything new leaves this node: the end of
         the next frame of any output wire, or the next heartbeat (ns)."""
-        t = self._next_hb_ns + 1 if f"heartbeat_{self.name}" in self._event_codecs else INF
+        t = self._next_hb_ns + 1 if self._hb_frame is not None else INF
         for o in self.outputs.values():
             # frames are flushed after every step: the next one ends at sample next_index + spf − 1
             t = min(t, (o.next_index + o.samples_per_frame - 1) * o.period_ns + 1)
@@ -639,8 +641,8 @@ class NodeRuntime(Inputs, Outputs):
         return {k for k in need if k[0] not in self._ended}
 
     def _heartbeat(self, state: NodeState, t_ns: int) -> None:
-        name = f"heartbeat_{self.name}"
-        if name not in self._event_codecs:
+        name = self._hb_frame
+        if name is None:
             return
         self._hb_counter += 1
         self._last_promise_us = max(self._last_promise_us, t_ns // 1000)

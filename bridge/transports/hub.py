@@ -871,6 +871,17 @@ class HubServer:
         foreground): what a real-time run gives SCHED_FIFO and CPU affinity."""
         return None if self._thread is None else self._thread.native_id
 
+    def thread_cpu_s(self) -> float:
+        """CPU seconds the event loop started by :meth:`start` has used so far (0.0 before it
+        started, in the foreground, or once it has ended): what the benchmarks add to the nodes'."""
+        ident = None if self._thread is None else self._thread.ident
+        if ident is None:
+            return 0.0
+        try:
+            return time.clock_gettime(time.pthread_getcpuclockid(ident))
+        except (OSError, ValueError):  # the thread has ended
+            return 0.0
+
     # -- running -----------------------------------------------------------------------
     def _bind(self, infos: list[tuple[Any, ...]]) -> list[socket.socket]:
         """One listening socket per resolved address, all on one port (the first one's if 0)."""
